@@ -50,17 +50,19 @@ JOINTS = [
 # Visual geometry per link, in the link's frame (metres). Fitted, see the module docstring.
 GEOMETRY = {
     "LBicep": [
-        ("capsule", (0.02, 0.0, 0.0), (0.085, 0.012, 0.0), 0.0227),
+        ("capsule", (0.02, 0.0, 0.0), (0.085, 0.012, 0.0), 0.0214),
     ],
     "LElbow": [
-        ("sphere", (0.0, 0.0, 0.0), 0.0239),
+        ("sphere", (0.0, 0.0, 0.0), 0.0277),
     ],
     "LForeArm": [
-        ("capsule", (0.0, 0.0, 0.0), (0.08, 0.0, 0.0), 0.0214),
+        # Reaches past the wrist joint: NAO's forearm shell covers the wrist and the hand's base.
+        ("capsule", (0.0, 0.0, 0.0), (0.1072, 0.0, 0.0), 0.0213),
     ],
     "l_wrist": [
-        ("ellipsoid", (0.0534, -0.0017, 0.0091), (0.0, 0.0, 0.0), (0.030, 0.0359, 0.0249)),
-        ("capsule", (0.030, 0.018, -0.020), (0.060, 0.028, -0.030), 0.0173),
+        ("ellipsoid", (0.0496, -0.0017, 0.0100), (0.0, 0.0, 0.0), (0.0395, 0.0359, 0.0223)),
+        # thumb
+        ("capsule", (0.030, 0.018, -0.020), (0.060, 0.028, -0.030), 0.0074),
     ],
 }
 

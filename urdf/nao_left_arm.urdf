@@ -21,17 +21,17 @@
     <inertial><mass value="0.1"/><origin xyz="0 0 0"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>
     <visual>
       <origin xyz="0.0525 0.006 0" rpy="0 1.5708 0.18256"/>
-      <geometry><cylinder radius="0.031" length="0.0660984"/></geometry>
+      <geometry><cylinder radius="0.0214" length="0.0660984"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
       <origin xyz="0.02 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.031"/></geometry>
+      <geometry><sphere radius="0.0214"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
       <origin xyz="0.085 0.012 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.031"/></geometry>
+      <geometry><sphere radius="0.0214"/></geometry>
       <material name="arm_grey"/>
     </visual>
   </link>
@@ -39,48 +39,48 @@
     <inertial><mass value="0.1"/><origin xyz="0 0 0"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.032"/></geometry>
+      <geometry><sphere radius="0.0277"/></geometry>
       <material name="arm_grey"/>
     </visual>
   </link>
   <link name="LForeArm">
     <inertial><mass value="0.1"/><origin xyz="0 0 0"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>
     <visual>
-      <origin xyz="0.025 0 0" rpy="0 1.5708 0"/>
-      <geometry><cylinder radius="0.03" length="0.05"/></geometry>
+      <origin xyz="0.0536 0 0" rpy="0 1.5708 0"/>
+      <geometry><cylinder radius="0.0213" length="0.1072"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.03"/></geometry>
+      <geometry><sphere radius="0.0213"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
-      <origin xyz="0.05 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.03"/></geometry>
+      <origin xyz="0.1072 0 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0213"/></geometry>
       <material name="arm_grey"/>
     </visual>
   </link>
   <link name="l_wrist">
     <inertial><mass value="0.1"/><origin xyz="0 0 0"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>
     <visual>
-      <origin xyz="0.04 0 -0.008" rpy="0 0 0"/>
-      <geometry><mesh filename="meshes/unit_sphere.obj" scale="0.05 0.03 0.03"/></geometry>
+      <origin xyz="0.0496 -0.0017 0.01" rpy="0 0 0"/>
+      <geometry><mesh filename="meshes/unit_sphere.obj" scale="0.0395 0.0359 0.0223"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
       <origin xyz="0.045 0.023 -0.025" rpy="0 1.87707 0.321751"/>
-      <geometry><cylinder radius="0.011" length="0.0331662"/></geometry>
+      <geometry><cylinder radius="0.0074" length="0.0331662"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
       <origin xyz="0.03 0.018 -0.02" rpy="0 0 0"/>
-      <geometry><sphere radius="0.011"/></geometry>
+      <geometry><sphere radius="0.0074"/></geometry>
       <material name="arm_grey"/>
     </visual>
     <visual>
       <origin xyz="0.06 0.028 -0.03" rpy="0 0 0"/>
-      <geometry><sphere radius="0.011"/></geometry>
+      <geometry><sphere radius="0.0074"/></geometry>
       <material name="arm_grey"/>
     </visual>
   </link>
