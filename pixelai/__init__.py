@@ -4,16 +4,29 @@ The core (this package) needs torch and numpy only; the simulated NAO and the an
 live in the ``renderers`` package (PyBullet, pytorch-kinematics).
 """
 
+from .agent import ActiveInferenceAgent, AgentStep, ClosedLoopLog, run_closed_loop
 from .constants import IMAGE_SHAPE, JOINT_NAMES
+from .conv_decoder import ConvDecoder
 from .forward_model import ForwardModel
+from .inference_params import InferenceParams
+from .perception import DivergenceError, PerceptionResult, perceive
 from .preprocessing import preprocess
 from .registry import available_forward_models, load_forward_model
 
 __all__ = [
     "IMAGE_SHAPE",
+    "ConvDecoder",
     "JOINT_NAMES",
     "ForwardModel",
     "available_forward_models",
     "load_forward_model",
     "preprocess",
+    "ActiveInferenceAgent",
+    "AgentStep",
+    "ClosedLoopLog",
+    "DivergenceError",
+    "InferenceParams",
+    "PerceptionResult",
+    "perceive",
+    "run_closed_loop",
 ]

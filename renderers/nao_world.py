@@ -140,6 +140,19 @@ class NaoWorld:
                                         physicsClientId=self._client)[4:6]
         return np.array(pos), np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)
 
+    def hand_pixel(self) -> np.ndarray:
+        """Where the hand (l_gripper frame) projects in the frame, as (x, y) in [0, 1] from the
+        top-left corner; values outside [0, 1] (or NaN behind the camera) are out of view."""
+        pos = np.array(self._p.getLinkState(self._robot, self._link_index["l_gripper"], computeForwardKinematics=True,
+                                            physicsClientId=self._client)[4])
+        eye, rot = self.camera_pose()
+        x, y, z = rot.T @ (pos - eye)
+        if x <= 0:
+            return np.array([np.nan, np.nan])
+        u = 0.5 - 0.5 * (y / x) / self.camera.tan_half_h
+        v = 0.5 - 0.5 * (z / x) / self.camera.tan_half_v
+        return np.array([u, v])
+
     def _render(self):
         if self._frame is None:
             p = self._p

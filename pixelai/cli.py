@@ -1,0 +1,94 @@
+"""The ``pixelai`` command line: make-dataset, train, benchmark."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+
+def _make_dataset(args) -> int:
+    from .data import DatasetConfig, make_dataset, save_dataset
+
+    cfg = DatasetConfig(samples=args.samples, uniform_fraction=args.uniform_fraction,
+                        operator_fraction=args.operator_fraction, seed=args.seed, min_coverage=args.min_coverage,
+                        noise_std=args.noise_std,
+                        resolution=tuple(args.resolution) if args.resolution else None)
+    data = make_dataset(cfg, show_progress=not args.quiet)
+    path = save_dataset(data, args.out)
+    print(f"saved {len(data['angles'])} samples {data['provenance']['counts']} to {path}")
+    return 0
+
+
+def _train(args) -> int:
+    from .training import TrainConfig, train
+
+    cfg = TrainConfig(lr=args.lr, lr_decay=args.lr_decay, lr_decay_every=args.lr_decay_every,
+                      batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
+                      eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads)
+    summary = train(args.dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
+                    max_seconds=args.max_seconds)
+    print(json.dumps(summary, indent=2))
+    if args.export:
+        shutil.copyfile(Path(args.out) / "best.pt", args.export)
+        print(f"exported the best checkpoint to {args.export}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="pixelai", description="Pixel-based deep active inference (PixelAI).")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("make-dataset", help="render the decoder's training set from the simulated NAO",
+                       description="Render (joint angles, image) pairs with the paper's three methods: uniform "
+                                   "random poses in view, simulated-operator trajectories with the hand centred, "
+                                   "and samples of a Gaussian fitted to the operator set.")
+    d.add_argument("--out", default="data/sim_nao_3200.npz", help="output .npz (default: %(default)s)")
+    d.add_argument("--samples", type=int, default=3200, help="total number of samples (default: %(default)s)")
+    d.add_argument("--uniform-fraction", type=float, default=0.25, help="share of uniform samples (default: %(default)s)")
+    d.add_argument("--operator-fraction", type=float, default=0.20,
+                   help="share of operator-trajectory samples; the rest are Gaussian (default: %(default)s)")
+    d.add_argument("--seed", type=int, default=0, help="seed of every random choice and of the pixel noise (default: %(default)s)")
+    d.add_argument("--min-coverage", type=float, default=0.04,
+                   help="keep a view only if the arm covers more than this fraction of it (default: %(default)s)")
+    d.add_argument("--noise-std", type=float, default=0.007,
+                   help="Gaussian pixel noise std on [0, 1], as the paper's simulated camera (default: %(default)s)")
+    d.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"),
+                   help="raw render resolution (default: the world's standard resolution)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=_make_dataset)
+
+    t = sub.add_parser("train", help="train the convolutional decoder (resumable)",
+                       description="Train the ConvDecoder with the paper's recipe. Rerunning with the same --out "
+                                   "resumes from its last.pt; the best test checkpoint is best.pt.")
+    t.add_argument("--dataset", default="data/sim_nao_3200.npz", help="dataset from make-dataset (default: %(default)s)")
+    t.add_argument("--out", default="runs/decoder_sim", help="run directory (default: %(default)s)")
+    t.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default: %(default)s)")
+    t.add_argument("--lr-decay", type=float, default=0.95, help="learning-rate factor (default: %(default)s)")
+    t.add_argument("--lr-decay-every", type=int, default=5000, help="steps between decays (default: %(default)s)")
+    t.add_argument("--batch-size", type=int, default=200, help="mini-batch size (default: %(default)s)")
+    t.add_argument("--test-fraction", type=float, default=0.10, help="held-out share (default: %(default)s)")
+    t.add_argument("--max-steps", type=int, default=40000, help="upper bound on optimiser steps (default: %(default)s)")
+    t.add_argument("--eval-every", type=int, default=100, help="steps between test evaluations and saves (default: %(default)s)")
+    t.add_argument("--patience", type=int, default=3000,
+                   help="stop after this many steps without a better test error (default: %(default)s)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and batches (default: %(default)s)")
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    t.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")
+    t.add_argument("--export", default=None, help="copy best.pt here when done (e.g. pixelai/checkpoints/decoder_sim.pt)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_train)
+
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""The paper's convolutional decoder g(mu) (released architecture), with its checkpoints."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .constants import IMAGE_SHAPE, JOINT_NAMES
+from .forward_model import ForwardModel
+
+ARCHITECTURE = "pixelai.ConvDecoder"
+ARCHITECTURE_VERSION = 1
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "decoder_sim.pt"
+
+# Keys of the authors' released state_dict, in the order of this module's layers.
+_REFERENCE_KEYS = ("ff_layers.0", "ff_layers.2", "conv_layers.0", "conv_layers.2", "conv_layers.4",
+                   "conv_layers.6", "conv_layers.9")
+
+
+class ConvDecoder(ForwardModel):
+    """Linear 4->512, Linear 512->1120 -> 16x7x10 -> UpConv/Conv x2 -> Dropout -> UpConv -> sigmoid.
+
+    joint_min, joint_max: per-joint range (rad), shape (n,); the input is min-max normalised to
+    [-1, 1] inside the module, so gradients are with respect to radians.
+    `input_scale` (n,) = 2 / (max - min) is d(normalised input)/d(radians).
+    forward(mu): (B, n) rad -> (B, 1, 56, 80) in [0, 1].
+    """
+
+    def __init__(self, joint_min, joint_max, *, joint_names=JOINT_NAMES, dropout: float = 0.15):
+        super().__init__()
+        jmin = torch.as_tensor(np.asarray(joint_min, dtype=np.float64), dtype=torch.float32)
+        jmax = torch.as_tensor(np.asarray(joint_max, dtype=np.float64), dtype=torch.float32)
+        n = len(joint_names)
+        if jmin.shape != (n,) or jmax.shape != (n,):
+            raise ValueError(f"Expected joint_min and joint_max of shape ({n},); got {tuple(jmin.shape)}, {tuple(jmax.shape)}")
+        if not (torch.isfinite(jmin).all() and torch.isfinite(jmax).all() and (jmax > jmin).all()):
+            raise ValueError(f"Expected finite joint ranges with max > min; got min {jmin.tolist()}, max {jmax.tolist()}")
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"Expected dropout in [0, 1); got {dropout}")
+        self.joint_names = tuple(joint_names)
+        self.register_buffer("joint_min", jmin)
+        self.register_buffer("joint_max", jmax)
+        self.register_buffer("input_scale", 2.0 / (jmax - jmin))
+        self.ff_layers = nn.Sequential(nn.Linear(n, 512), nn.ReLU(), nn.Linear(512, 1120), nn.ReLU())
+        self.conv_layers = nn.Sequential(
+            nn.ConvTranspose2d(16, 64, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1, padding=1), nn.ReLU(),
+            nn.ConvTranspose2d(64, 16, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(16, 16, 3, stride=1, padding=1), nn.ReLU(),
+            nn.Dropout(dropout),
+            nn.ConvTranspose2d(16, 1, 4, stride=2, padding=1), nn.Sigmoid(),
+        )
+        self.metadata: dict = {}
+
+    def normalize(self, mu: torch.Tensor) -> torch.Tensor:
+        """Radians (B, n) -> the network's input in [-1, 1] over the training range."""
+        return (mu - self.joint_min.to(mu.dtype)) * self.input_scale.to(mu.dtype) - 1.0
+
+    def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        x = self.normalize(mu).to(self.joint_min.dtype)
+        h = self.ff_layers(x).view(-1, 16, 7, 10)
+        return self.conv_layers(h).to(mu.dtype)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save(self, path, **metadata) -> Path:
+        """Write a checkpoint (state_dict + metadata) atomically; extra keyword metadata is stored."""
+        path = Path(path)
+        meta = {**self.metadata, **metadata}
+        meta.update(architecture=ARCHITECTURE, version=ARCHITECTURE_VERSION, joint_names=list(self.joint_names),
+                    joint_min=self.joint_min.tolist(), joint_max=self.joint_max.tolist(),
+                    image_shape=list(IMAGE_SHAPE), dropout=float(self.conv_layers[8].p))
+        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
+        atomic_torch_save({"metadata": meta, "state_dict": state}, path)
+        return path
+
+    @classmethod
+    def from_checkpoint(cls, path, *, map_location="cpu") -> "ConvDecoder":
+        """Load a checkpoint written by `save` (weights_only); clear errors for foreign files."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"Expected a ConvDecoder checkpoint at {path}; got no file")
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+        if not (isinstance(blob, dict) and "metadata" in blob and "state_dict" in blob):
+            raise ValueError(f"Expected a PixelAI checkpoint with 'metadata' and 'state_dict' in {path}; got "
+                             f"{sorted(blob)[:6] if isinstance(blob, dict) else type(blob).__name__} "
+                             "(for the authors' weights use ConvDecoder.from_reference)")
+        meta = blob["metadata"]
+        if meta.get("architecture") != ARCHITECTURE or meta.get("version") != ARCHITECTURE_VERSION:
+            raise ValueError(f"Expected architecture {ARCHITECTURE} version {ARCHITECTURE_VERSION} in {path}; got "
+                             f"{meta.get('architecture')} version {meta.get('version')}")
+        if tuple(meta.get("image_shape", ())) != IMAGE_SHAPE:
+            raise ValueError(f"Expected image shape {IMAGE_SHAPE} in {path}; got {meta.get('image_shape')}")
+        model = cls(meta["joint_min"], meta["joint_max"], joint_names=tuple(meta["joint_names"]),
+                    dropout=meta.get("dropout", 0.15))
+        _load_state(model, blob["state_dict"], str(path))
+        model.metadata = dict(meta)
+        return model.eval()
+
+    @classmethod
+    def from_reference(cls, weights_path, data_range_path, *, map_location="cpu") -> "ConvDecoder":
+        """Load weights saved by the authors' training code and their 2x4 data-range CSV.
+
+        weights_path: their state_dict (keys ff_layers.0/2.*, conv_layers.0/2/4/6/9.*).
+        data_range_path: CSV, first row per-joint max, second row per-joint min (rad).
+        """
+        rng = np.loadtxt(data_range_path, delimiter=",", ndmin=2)
+        if rng.shape != (2, len(JOINT_NAMES)):
+            raise ValueError(f"Expected a 2x{len(JOINT_NAMES)} data range (row 0 max, row 1 min) in "
+                             f"{data_range_path}; got shape {rng.shape}")
+        state = torch.load(weights_path, map_location=map_location, weights_only=True)
+        if not isinstance(state, dict):
+            raise ValueError(f"Expected a state_dict in {weights_path}; got {type(state).__name__}")
+        expected = {f"{k}.{p}" for k in _REFERENCE_KEYS for p in ("weight", "bias")}
+        if set(state) != expected:
+            raise ValueError(f"Expected the released decoder's keys {sorted(expected)} in {weights_path}; got "
+                             f"missing {sorted(expected - set(state))}, unexpected {sorted(set(state) - expected)}")
+        model = cls(rng[1], rng[0])
+        _load_state(model, state, str(weights_path), strict_buffers=False)
+        model.metadata = {"source": "reference", "weights": str(weights_path)}
+        return model.eval()
+
+
+def _load_state(model: ConvDecoder, state: dict, where: str, *, strict_buffers: bool = True) -> None:
+    own = model.state_dict()
+    for key, value in state.items():
+        if key in own and own[key].shape != value.shape:
+            raise ValueError(f"Expected {key} of shape {tuple(own[key].shape)} in {where}; got {tuple(value.shape)} "
+                             "(a checkpoint of another architecture)")
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    buffers = {"joint_min", "joint_max", "input_scale"}
+    missing = [k for k in missing if strict_buffers or k not in buffers]
+    if missing or unexpected:
+        raise ValueError(f"Expected the ConvDecoder's parameters in {where}; got missing {missing}, "
+                         f"unexpected {unexpected}")
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """torch.save to a temporary file in the same folder, then rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_shipped_decoder(*, path=None, device=None) -> ConvDecoder:
+    """The decoder trained on the project's simulated NAO, shipped in pixelai/checkpoints/."""
+    model = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT if path is None else path)
+    return model.to(device) if device is not None else model

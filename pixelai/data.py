@@ -1,0 +1,200 @@
+"""Training data from the simulated NAO: the paper's three sampling methods (section 4.1).
+
+1. uniform: joint angles uniform within the limits, kept when the arm is in view;
+2. operator: smooth trajectories through random waypoints where the hand is near the image
+   centre (a simulated operator), sampled at the camera rate (15 Hz);
+3. gaussian: samples of a Gaussian fitted by maximum likelihood to the operator set.
+
+Every kept view passes the same coverage filter: the arm covers more than `min_coverage` of
+the frame (facts.md: 4 %, the benchmark's filter for cores). Needs pybullet (renderers).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .constants import JOINT_LIMITS, JOINT_NAMES
+
+METHODS = ("uniform", "operator", "gaussian")
+DATASET_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """How to build a dataset. Fractions are of `samples` (the rest goes to 'gaussian')."""
+
+    samples: int = 3200
+    uniform_fraction: float = 0.25
+    operator_fraction: float = 0.20
+    seed: int = 0
+    min_coverage: float = 0.04
+    noise_std: float = 0.007
+    camera_rate_hz: float = 15.0
+    operator_speed: float = 0.6  # rad/s, typical joint-space speed of the operator's hand
+    centre_box: float = 0.25  # waypoint hand within +-centre_box of the image centre (fraction)
+    resolution: tuple[int, int] | None = None  # None: the world's standard resolution
+
+    def __post_init__(self):
+        if self.samples < 10:
+            raise ValueError(f"Expected samples >= 10; got {self.samples}")
+        fr = (self.uniform_fraction, self.operator_fraction)
+        if not all(0 < f < 1 for f in fr) or sum(fr) >= 1:
+            raise ValueError(f"Expected fractions in (0, 1) with a sum below 1; got {fr}")
+        if not 0 <= self.min_coverage < 1:
+            raise ValueError(f"Expected min_coverage in [0, 1); got {self.min_coverage}")
+        if not (self.noise_std >= 0 and self.camera_rate_hz > 0 and self.operator_speed > 0 and 0 < self.centre_box <= 0.5):
+            raise ValueError("Expected noise_std >= 0, camera_rate_hz > 0, operator_speed > 0, centre_box in (0, 0.5]; got "
+                             f"{self.noise_std}, {self.camera_rate_hz}, {self.operator_speed}, {self.centre_box}")
+
+    def counts(self) -> dict[str, int]:
+        n_uniform = round(self.samples * self.uniform_fraction)
+        n_operator = round(self.samples * self.operator_fraction)
+        return {"uniform": n_uniform, "operator": n_operator, "gaussian": self.samples - n_uniform - n_operator}
+
+
+_LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
+_UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
+
+
+def _keep(world, q, cfg) -> np.ndarray | None:
+    obs = world.reset(q)
+    return obs[0] if world.arm_coverage() > cfg.min_coverage else None
+
+
+def sample_uniform(world, n, rng, cfg, progress=None):
+    angles, images = [], []
+    while len(angles) < n:
+        q = rng.uniform(_LOWER, _UPPER)
+        obs = _keep(world, q, cfg)
+        if obs is not None:
+            angles.append(q)
+            images.append(obs)
+            progress and progress.update()
+    return np.array(angles), np.array(images)
+
+
+def _centred_waypoint(world, rng, cfg, mean, cov):
+    while True:
+        q = np.clip(rng.multivariate_normal(mean, cov), _LOWER, _UPPER)
+        world.reset(q)
+        u, v = world.hand_pixel()
+        if abs(u - 0.5) <= cfg.centre_box and abs(v - 0.5) <= cfg.centre_box and world.arm_coverage() > cfg.min_coverage:
+            return q
+
+
+def sample_operator(world, n, rng, cfg, progress=None):
+    """Minimum-jerk moves between hand-centred waypoints, sampled at the camera rate."""
+    from .constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+
+    # The operator's waypoints come from a broad prior around the working area of the arm.
+    mean, cov = np.array(NAO_GAUSSIAN_MEAN), 2.0 * np.array(NAO_GAUSSIAN_COV)
+    angles, images = [], []
+    q = _centred_waypoint(world, rng, cfg, mean, cov)
+    while len(angles) < n:
+        target = _centred_waypoint(world, rng, cfg, mean, cov)
+        duration = max(np.abs(target - q).max() / cfg.operator_speed, 2.0 / cfg.camera_rate_hz)
+        for t in np.arange(1, int(np.ceil(duration * cfg.camera_rate_hz)) + 1) / cfg.camera_rate_hz:
+            s = min(t / duration, 1.0)
+            qt = q + (target - q) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+            obs = _keep(world, qt, cfg)
+            if obs is not None and len(angles) < n:
+                angles.append(qt)
+                images.append(obs)
+                progress and progress.update()
+        q = target
+    return np.array(angles), np.array(images)
+
+
+def fit_gaussian(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood mean (n,) and covariance (n, n) of angles (N, n)."""
+    mean = angles.mean(axis=0)
+    centred = angles - mean
+    return mean, centred.T @ centred / len(angles)
+
+
+def sample_gaussian(world, n, rng, cfg, mean, cov, progress=None):
+    angles, images = [], []
+    while len(angles) < n:
+        q = rng.multivariate_normal(mean, cov)
+        if np.any(q < _LOWER) or np.any(q > _UPPER):
+            continue
+        obs = _keep(world, q, cfg)
+        if obs is not None:
+            angles.append(q)
+            images.append(obs)
+            progress and progress.update()
+    return np.array(angles), np.array(images)
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = True) -> dict:
+    """Render the dataset; returns a dict of arrays (angles (N, 4) rad, images (N, 56, 80) uint8,
+    method (N,) index into METHODS) and the provenance."""
+    from renderers.nao_world import NaoWorld
+
+    counts = cfg.counts()
+    rng = np.random.default_rng(cfg.seed)
+    bar = tqdm(total=cfg.samples, desc="rendering dataset", disable=not show_progress)
+    with NaoWorld(resolution=cfg.resolution, noise_std=cfg.noise_std, seed=cfg.seed) as world:
+        qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar)
+        qo, io = sample_operator(world, counts["operator"], rng, cfg, bar)
+        mean, cov = fit_gaussian(qo)
+        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, mean, cov, bar)
+        resolution = world.resolution
+    bar.close()
+    angles = np.concatenate([qu, qo, qg]).astype(np.float32)
+    images = np.round(np.concatenate([iu, io, ig]) * 255.0).astype(np.uint8)
+    method = np.concatenate([np.full(len(a), i, np.int8) for i, a in enumerate((qu, qo, qg))])
+    provenance = {
+        "format": DATASET_FORMAT, "config": {**asdict(cfg), "resolution": list(resolution)},
+        "counts": counts, "joint_names": list(JOINT_NAMES), "methods": list(METHODS),
+        "operator_gaussian": {"mean": mean.tolist(), "cov": cov.tolist()},
+        "commit": git_commit(), "machine": platform.platform(),
+    }
+    return {"angles": angles, "images": images, "method": method, "provenance": provenance}
+
+
+def save_dataset(data: dict, path) -> Path:
+    """One compressed .npz (angles, images, method, provenance JSON), written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, angles=data["angles"], images=data["images"], method=data["method"],
+                            provenance=np.array(json.dumps(data["provenance"])))
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_dataset(path) -> dict:
+    """Inverse of save_dataset; images come back as float32 (N, 1, 56, 80) in [0, 1]."""
+    with np.load(path, allow_pickle=False) as f:
+        missing = {"angles", "images", "method", "provenance"} - set(f.files)
+        if missing:
+            raise ValueError(f"Expected a PixelAI dataset with angles, images, method, provenance in {path}; "
+                             f"got {sorted(f.files)}")
+        return {"angles": f["angles"].astype(np.float32),
+                "images": (f["images"].astype(np.float32) / 255.0)[:, None],
+                "method": f["method"], "provenance": json.loads(str(f["provenance"]))}

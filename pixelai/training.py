@@ -1,0 +1,184 @@
+"""Train the ConvDecoder with the paper's recipe; resumable, deterministic for a seed.
+
+Adam (lr 1e-4), lr x0.95 every 5000 steps, mini-batch 200, MSE, 10 % held out for testing; the
+checkpoint with the best test error is kept, and training stops once the test error has not
+improved for `patience` steps.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .conv_decoder import ConvDecoder, atomic_torch_save
+from .data import load_dataset
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The paper's recipe by default; `eval_every` and `patience` are in optimiser steps."""
+
+    lr: float = 1e-4
+    lr_decay: float = 0.95
+    lr_decay_every: int = 5000
+    batch_size: int = 200
+    test_fraction: float = 0.10
+    max_steps: int = 40000
+    eval_every: int = 100
+    patience: int = 3000
+    seed: int = 0
+    threads: int | None = None
+
+    def __post_init__(self):
+        if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
+            raise ValueError(f"Expected positive lr, batch_size, lr_decay_every and lr_decay in (0, 1]; got {self}")
+        if not 0 < self.test_fraction < 1:
+            raise ValueError(f"Expected test_fraction in (0, 1); got {self.test_fraction}")
+        if not (self.max_steps > 0 and self.eval_every > 0 and self.patience > 0):
+            raise ValueError(f"Expected positive max_steps, eval_every and patience; got {self}")
+
+
+def split_indices(n: int, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A seeded permutation split into (train, test) indices."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_test = max(1, round(n * test_fraction))
+    return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+
+
+@torch.no_grad()
+def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, batch: int = 500) -> float:
+    """Mean squared error per pixel, in eval mode."""
+    was_training = model.training
+    model.eval()
+    total = 0.0
+    for i in range(0, len(angles), batch):
+        total += torch.nn.functional.mse_loss(model(angles[i:i + batch]), images[i:i + batch], reduction="sum").item()
+    model.train(was_training)
+    return total / images.numel()
+
+
+def _plot_curve(history: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.semilogy(history["step"], history["train"], label="train (running mean)")
+    ax.semilogy(history["step"], history["test"], label="test")
+    ax.axhline(0.0015, color="grey", ls=":", label="target 0.0015")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("MSE per pixel")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=None, show_progress: bool = True,
+          max_seconds: float | None = None) -> dict:
+    """Train (or resume) in `out_dir`: last.pt (resume state), best.pt (best test checkpoint),
+    history.json and loss_curve.png. Returns the summary. `max_seconds` stops cleanly early
+    (resumable)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    data = load_dataset(dataset_path)
+    angles = torch.as_tensor(data["angles"])
+    images = torch.as_tensor(data["images"])
+    train_idx, test_idx = split_indices(len(angles), cfg.test_fraction, cfg.seed)
+    xa, ya = angles[train_idx].to(device), images[train_idx].to(device)
+    xt, yt = angles[test_idx].to(device), images[test_idx].to(device)
+
+    torch.manual_seed(cfg.seed)
+    jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
+    model = ConvDecoder(jmin.numpy(), jmax.numpy()).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step, best, best_step, elapsed = 0, float("inf"), 0, 0.0
+    history = {"step": [], "train": [], "test": []}
+    last = out / "last.pt"
+    if last.is_file():
+        state = torch.load(last, map_location=device, weights_only=True)
+        if state["config"] != asdict(cfg) or state["dataset"] != str(dataset_path):
+            raise ValueError(f"Expected to resume {last} with the same config and dataset; got config "
+                             f"{state['config']} / {state['dataset']} there, {asdict(cfg)} / {dataset_path} now")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        gen.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        step, best, best_step, elapsed = state["step"], state["best"], state["best_step"], state["elapsed"]
+        history = json.loads(state["history"])
+        order, pos = state["order"], state["pos"]
+    else:
+        order, pos = torch.randperm(len(xa), generator=gen), 0
+
+    meta = {"dataset": str(dataset_path), "dataset_provenance": data["provenance"], "train_config": asdict(cfg),
+            "data_seed": data["provenance"]["config"]["seed"]}
+
+    def save_state():
+        atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                           "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step,
+                           "best": best, "best_step": best_step, "elapsed": elapsed, "config": asdict(cfg),
+                           "dataset": str(dataset_path), "history": json.dumps(history), "order": order,
+                           "pos": pos}, last)
+        (out / "history.json").write_text(json.dumps(history))
+        _plot_curve(history, out / "loss_curve.png")
+
+    model.train()
+    t_start = time.perf_counter() - elapsed
+    running = []
+    bar = tqdm(total=cfg.max_steps, initial=step, desc="training decoder", disable=not show_progress)
+    stop_reason = "max_steps"
+    try:
+        while step < cfg.max_steps:
+            if pos + cfg.batch_size > len(order):
+                order, pos = torch.randperm(len(xa), generator=gen), 0
+            idx = order[pos:pos + cfg.batch_size].to(device)
+            pos += cfg.batch_size
+            loss = torch.nn.functional.mse_loss(model(xa[idx]), ya[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            running.append(loss.item())
+            bar.update()
+            if step % cfg.eval_every == 0:
+                test = evaluate(model, xt, yt)
+                history["step"].append(step)
+                history["train"].append(float(np.mean(running)))
+                history["test"].append(test)
+                running = []
+                if test < best:
+                    best, best_step = test, step
+                    model.save(out / "best.pt", test_mse=test, step=step, **meta)
+                bar.set_postfix(test=f"{test:.5f}", best=f"{best:.5f}")
+                elapsed = time.perf_counter() - t_start
+                save_state()
+                if step - best_step >= cfg.patience:
+                    stop_reason = "test error stopped improving"
+                    break
+                if max_seconds is not None and elapsed >= max_seconds:
+                    stop_reason = "time budget"
+                    break
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - t_start
+    summary = {"best_test_mse": best, "best_step": best_step, "steps": step, "seconds": elapsed,
+               "stop_reason": stop_reason, "device": str(device), "threads": torch.get_num_threads()}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

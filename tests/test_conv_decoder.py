@@ -1,0 +1,112 @@
+"""ConvDecoder: architecture, checkpoints, the authors' weights."""
+
+import numpy as np
+import pytest
+import torch
+
+from pixelai import ConvDecoder, IMAGE_SHAPE
+from pixelai.conv_decoder import SHIPPED_CHECKPOINT
+
+JMIN, JMAX = [-0.5, -0.3, -1.5, -1.5], [1.5, 1.0, 1.5, -0.05]
+
+
+def test_architecture_matches_the_release():
+    m = ConvDecoder(JMIN, JMAX)
+    assert sum(p.numel() for p in m.parameters()) == 649473
+    out = m.eval()(torch.zeros(3, 4))
+    assert out.shape == (3, 1, *IMAGE_SHAPE) and 0 <= out.min() and out.max() <= 1
+    keys = [k for k in m.state_dict() if k.endswith("weight")]
+    assert keys == ["ff_layers.0.weight", "ff_layers.2.weight", "conv_layers.0.weight", "conv_layers.2.weight",
+                    "conv_layers.4.weight", "conv_layers.6.weight", "conv_layers.9.weight"]
+
+
+def test_normalisation_is_inside_the_module():
+    m = ConvDecoder(JMIN, JMAX)
+    x = m.normalize(torch.tensor([JMIN, JMAX]))
+    assert torch.allclose(x, torch.tensor([[-1.0] * 4, [1.0] * 4]))
+    assert torch.allclose(m.input_scale, 2 / (torch.tensor(JMAX) - torch.tensor(JMIN)))
+
+
+def test_gradient_is_in_radians():
+    torch.manual_seed(0)
+    m = ConvDecoder(JMIN, JMAX).double().eval()
+    mu = torch.tensor([[0.3, 0.1, 0.2, -0.7]], dtype=torch.float64, requires_grad=True)
+    w = torch.rand(1, 1, *IMAGE_SHAPE, dtype=torch.float64)
+    (g,) = torch.autograd.grad((m(mu) * w).sum(), mu)
+    eps = 1e-6
+    fd = []
+    for j in range(4):
+        d = torch.zeros_like(mu)
+        d[0, j] = eps
+        fd.append(((m(mu + d) * w).sum() - (m(mu - d) * w).sum()).item() / (2 * eps))
+    assert np.allclose(g[0].numpy(), fd, rtol=1e-5, atol=1e-8)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(1)
+    m = ConvDecoder(JMIN, JMAX).eval()
+    path = m.save(tmp_path / "d.pt", test_mse=0.001, data_seed=7)
+    back = ConvDecoder.from_checkpoint(path)
+    mu = torch.rand(5, 4)
+    assert torch.equal(m(mu), back(mu))
+    assert back.metadata["test_mse"] == 0.001 and back.metadata["data_seed"] == 7
+    assert back.metadata["joint_names"] == list(m.joint_names)
+    assert not back.training
+
+
+def test_bad_checkpoints(tmp_path):
+    m = ConvDecoder(JMIN, JMAX)
+    path = m.save(tmp_path / "d.pt")
+    blob = torch.load(path, weights_only=True)
+    blob["metadata"]["version"] = 99
+    torch.save(blob, tmp_path / "v.pt")
+    with pytest.raises(ValueError, match="version"):
+        ConvDecoder.from_checkpoint(tmp_path / "v.pt")
+    blob = torch.load(path, weights_only=True)
+    blob["state_dict"]["ff_layers.0.weight"] = torch.zeros(256, 4)
+    torch.save(blob, tmp_path / "s.pt")
+    with pytest.raises(ValueError, match="another architecture"):
+        ConvDecoder.from_checkpoint(tmp_path / "s.pt")
+    torch.save(m.state_dict(), tmp_path / "plain.pt")
+    with pytest.raises(ValueError, match="from_reference"):
+        ConvDecoder.from_checkpoint(tmp_path / "plain.pt")
+    with pytest.raises(FileNotFoundError):
+        ConvDecoder.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_from_reference(tmp_path):
+    torch.manual_seed(2)
+    src = ConvDecoder(JMIN, JMAX).eval()
+    theirs = {k: v for k, v in src.state_dict().items() if k not in ("joint_min", "joint_max", "input_scale")}
+    torch.save(theirs, tmp_path / "weights.pt")
+    np.savetxt(tmp_path / "range.csv", np.array([JMAX, JMIN]), delimiter=",")
+    m = ConvDecoder.from_reference(tmp_path / "weights.pt", tmp_path / "range.csv")
+    mu = torch.rand(4, 4)
+    assert torch.equal(m(mu), src(mu))
+    assert torch.allclose(m.joint_max, torch.tensor(JMAX)) and torch.allclose(m.joint_min, torch.tensor(JMIN))
+    np.savetxt(tmp_path / "bad.csv", np.zeros((3, 4)), delimiter=",")
+    with pytest.raises(ValueError, match="2x4"):
+        ConvDecoder.from_reference(tmp_path / "weights.pt", tmp_path / "bad.csv")
+    del theirs["conv_layers.9.bias"]
+    torch.save(theirs, tmp_path / "short.pt")
+    with pytest.raises(ValueError, match="missing"):
+        ConvDecoder.from_reference(tmp_path / "short.pt", tmp_path / "range.csv")
+
+
+def test_bad_construction_and_inputs():
+    with pytest.raises(ValueError, match="max > min"):
+        ConvDecoder(JMAX, JMIN)
+    with pytest.raises(ValueError, match="shape"):
+        ConvDecoder([0, 0], [1, 1])
+    m = ConvDecoder(JMIN, JMAX)
+    with pytest.raises(ValueError, match=r"shape \(B, 4\)"):
+        m(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="finite"):
+        m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
+
+
+def test_shipped_checkpoint_quality():
+    m = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT)
+    meta = m.metadata
+    assert meta["test_mse"] <= 0.0015, f"shipped decoder test MSE {meta['test_mse']}"
+    assert "data_seed" in meta and "dataset_provenance" in meta

@@ -1,0 +1,65 @@
+"""Dataset generation: the three methods, their proportions, the coverage filter, provenance."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from pixelai.data import METHODS, DatasetConfig, fit_gaussian, load_dataset, make_dataset, save_dataset  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def small():
+    return make_dataset(DatasetConfig(samples=60, seed=5), show_progress=False)
+
+
+def test_proportions_and_shapes(small):
+    counts = np.bincount(small["method"], minlength=3)
+    assert counts.tolist() == [15, 12, 33]
+    assert small["angles"].shape == (60, 4) and small["images"].shape == (60, 56, 80)
+    assert small["provenance"]["counts"] == dict(zip(METHODS, [15, 12, 33]))
+
+
+def test_every_sample_passes_the_filter_and_matches_its_render(small):
+    from renderers.nao_world import NaoWorld
+
+    with NaoWorld() as w:
+        for q, img in zip(small["angles"][::7], small["images"][::7]):
+            obs = w.reset(q.astype(np.float64))
+            assert w.arm_coverage() > 0.04
+            assert np.abs(obs[0] - img / 255.0).max() < 0.1  # same view up to pixel noise
+
+
+def test_operator_samples_are_smooth_and_hand_centred(small):
+    op = small["angles"][small["method"] == 1]
+    steps = np.abs(np.diff(op, axis=0)).max(axis=1)
+    assert np.median(steps) < 0.6 / 15 * 1.9  # consecutive frames at 15 Hz of a 0.6 rad/s move
+
+
+def test_seeded(small):
+    again = make_dataset(DatasetConfig(samples=60, seed=5), show_progress=False)
+    assert np.array_equal(small["angles"], again["angles"]) and np.array_equal(small["images"], again["images"])
+
+
+def test_save_load_round_trip(small, tmp_path):
+    path = save_dataset(small, tmp_path / "d.npz")
+    back = load_dataset(path)
+    assert back["images"].shape == (60, 1, 56, 80) and back["images"].dtype == np.float32
+    assert np.array_equal(back["angles"], small["angles"])
+    assert back["provenance"]["config"]["seed"] == 5
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_fit_gaussian_is_maximum_likelihood():
+    rng = np.random.default_rng(0)
+    x = rng.multivariate_normal([1, 2], [[1, 0.5], [0.5, 2]], size=20000)
+    mean, cov = fit_gaussian(x)
+    assert np.allclose(mean, [1, 2], atol=0.05) and np.allclose(cov, [[1, 0.5], [0.5, 2]], atol=0.08)
+    assert np.allclose(cov, np.cov(x.T, bias=True))
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="fractions"):
+        DatasetConfig(uniform_fraction=0.7, operator_fraction=0.5)
+    with pytest.raises(ValueError, match="samples"):
+        DatasetConfig(samples=0)

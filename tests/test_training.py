@@ -1,0 +1,67 @@
+"""A short training run: the loss falls, checkpoints are written, resuming is exact."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pixelai import ConvDecoder
+from pixelai.data import save_dataset
+from pixelai.training import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """A synthetic dataset: a dark blob whose position follows two of the joints."""
+    rng = np.random.default_rng(0)
+    n = 120
+    angles = rng.uniform(-1, 1, size=(n, 4)).astype(np.float32)
+    yy, xx = np.mgrid[0:56, 0:80]
+    images = []
+    for a in angles:
+        cy, cx = 28 + 15 * a[0], 40 + 25 * a[1]
+        blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 60.0)
+        images.append(np.round((0.6 - 0.45 * blob) * 255))
+    data = {"angles": angles, "images": np.array(images, np.uint8), "method": np.zeros(n, np.int8),
+            "provenance": {"config": {"seed": 0}, "synthetic": True}}
+    return save_dataset(data, tmp_path_factory.mktemp("data") / "toy.npz")
+
+
+CFG = dict(lr=1e-3, batch_size=20, max_steps=40, eval_every=10, patience=1000, seed=3, threads=1)
+
+
+def test_loss_falls_and_best_checkpoint_is_kept(dataset, tmp_path):
+    summary = train(dataset, tmp_path, TrainConfig(**CFG), show_progress=False)
+    hist = json.loads((tmp_path / "history.json").read_text())
+    from pixelai.data import load_dataset
+
+    images = load_dataset(dataset)["images"]
+    untrained = float(((images - 0.5) ** 2).mean())  # a fresh decoder's sigmoid outputs about 0.5
+    assert hist["test"][-1] < 0.5 * untrained and hist["train"][-1] < hist["train"][0]
+    assert summary["best_test_mse"] == pytest.approx(min(hist["test"]))
+    best = ConvDecoder.from_checkpoint(tmp_path / "best.pt")
+    assert best.metadata["test_mse"] == pytest.approx(summary["best_test_mse"])
+    assert (tmp_path / "loss_curve.png").stat().st_size > 0
+
+
+def test_resume_gives_the_same_weights(dataset, tmp_path):
+    full = tmp_path / "full"
+    train(dataset, full, TrainConfig(**CFG), show_progress=False)
+    part = tmp_path / "part"
+    cfg = TrainConfig(**{**CFG, "max_steps": 20})
+    train(dataset, part, cfg, show_progress=False)
+    # Continue the interrupted run to the full length (same config apart from the bound).
+    state = torch.load(part / "last.pt", weights_only=True)
+    state["config"]["max_steps"] = CFG["max_steps"]
+    torch.save(state, part / "last.pt")
+    train(dataset, part, TrainConfig(**CFG), show_progress=False)
+    a = torch.load(full / "last.pt", weights_only=True)["model"]
+    b = torch.load(part / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_refuses_another_config(dataset, tmp_path):
+    train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 10}), show_progress=False)
+    with pytest.raises(ValueError, match="same config"):
+        train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 10, "lr": 5e-4}), show_progress=False)
