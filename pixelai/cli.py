@@ -8,6 +8,8 @@ import shutil
 import sys
 from pathlib import Path
 
+from .benchmark.cli import add_benchmark_parser
+
 
 def _make_dataset(args) -> int:
     from .data import DatasetConfig, make_dataset, save_dataset
@@ -81,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--export", default=None, help="copy best.pt here when done (e.g. pixelai/checkpoints/decoder_sim.pt)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
+
+    add_benchmark_parser(sub)
 
     return ap
 

@@ -34,6 +34,15 @@ def _vector(value, name: str) -> np.ndarray:
     return v
 
 
+def apply_velocity(q, velocity, dt: float, max_step=None) -> np.ndarray:
+    """The joint angles after a velocity command: q + velocity * dt, each change limited to
+    +-max_step (rad) when given, clamped to the joint limits. Works on (4,) or (B, 4) arrays."""
+    dq = np.asarray(velocity, dtype=np.float64) * dt
+    if max_step is not None:
+        dq = np.clip(dq, -max_step, max_step)
+    return np.clip(np.asarray(q, dtype=np.float64) + dq, _LOWER, _UPPER)
+
+
 class NaoWorld:
     """A PyBullet world of NAO's torso, head and left arm; the arm is moved kinematically.
 
@@ -119,10 +128,7 @@ class NaoWorld:
         velocity = _vector(velocity, "velocity")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"Expected dt > 0 (s); got {dt}")
-        dq = velocity * dt
-        if self.max_step is not None:
-            dq = np.clip(dq, -self.max_step, self.max_step)
-        self._set(np.clip(self._q + dq, _LOWER, _UPPER))
+        self._set(apply_velocity(self._q, velocity, dt, self.max_step))
         return self.observation()
 
     # -- rendering -----------------------------------------------------------------------------

@@ -1,0 +1,269 @@
+"""Active inference in closed loop: `ActiveInferenceAgent` (Algorithm 1) and `run_closed_loop`.
+
+Each step takes the current camera observation, updates the belief mu (perception term and,
+with a goal image rho, the attractor term) and the velocity a (action term), and returns the
+belief and the velocity command to send. a is an Euler-integrated state (Alg. 1, line 13),
+clamped after every step so that |a dt| <= params.action_clip (anti-windup: the stored state is
+the clipped one); the command sent is a with the components where |a dt| < params.min_command
+set to 0 (they keep accumulating in a). With a goal, the attractor term is a second
+vector-Jacobian product on the step's single forward pass: the action needs the perception
+term alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .free_energy import (action_derivative, adapt_sigma_v, attractor_term, belief_derivative, clip_action,
+                          euler_step, gate_command, mean_squared, perception_term, predict_with_graph,
+                          prediction_error, to_normalized)
+from .inference_params import InferenceParams
+from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
+                         eval_mode, gradient_scale, joint_bounds)
+
+
+@dataclass
+class AgentStep:
+    """One agent step, tensors (B, ...) on the agent's device.
+
+    mu: (B, n) belief after the step (rad); NaN for failed trials.
+    action: (B, n) velocity command to send (rad/s): clipped and gated; 0 for failed trials.
+    visual_error: (B,) mean squared error x - g(mu) before the update.
+    goal_error: (B,) mean squared error rho - g(mu) before the update; None without a goal.
+    failed: (B,) bool, trials whose belief or action has become NaN or inf (at this or an earlier step).
+    """
+
+    mu: torch.Tensor
+    action: torch.Tensor
+    visual_error: torch.Tensor
+    goal_error: torch.Tensor | None
+    failed: torch.Tensor
+
+
+class ActiveInferenceAgent:
+    """PixelAI's perception-and-action loop for B independent trials.
+
+    model: a ForwardModel; params: InferenceParams (e.g. InferenceParams.paper("action", level)).
+    gradient_space: overrides params.gradient_space; clamp_to_limits: clamp mu to the joint
+    limits after each step (see pixelai.perception).
+    Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
+    A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
+    """
+
+    def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
+                 clamp_to_limits: bool = True):
+        if not isinstance(params, InferenceParams):
+            raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
+        self.model = model
+        self.params = params
+        self.gradient_space = params.gradient_space if gradient_space is None else gradient_space
+        self.clamp_to_limits = clamp_to_limits
+        self.mu: torch.Tensor | None = None
+        self.a: torch.Tensor | None = None
+        self.goal: torch.Tensor | None = None
+        self.sigma_v: torch.Tensor | None = None
+        self.adapted: torch.Tensor | None = None
+        self.failed: torch.Tensor | None = None
+        self.messages: list[str] = []
+        self.steps = 0
+
+    def reset(self, mu0: torch.Tensor, goal=None) -> None:
+        """Start B trials: belief mu0 (B, n) rad, velocity 0, optional goal image rho.
+
+        goal: (B, 1, H, W) in [0, 1], or (1, 1, H, W) shared by all trials; None: no attractor.
+        """
+        mu0 = check_beliefs(self.model, mu0, clamp_to_limits=self.clamp_to_limits)
+        self._scale = gradient_scale(self.model, self.gradient_space, mu0)
+        self._bounds = joint_bounds(self.model, mu0) if self.clamp_to_limits else None
+        if goal is not None:
+            goal_batch = goal.shape[0] if hasattr(goal, "shape") and len(goal.shape) == 4 else None
+            like = mu0[:1] if goal_batch == 1 else mu0
+            goal = check_images(self.model, goal, like, name="goal")
+            goal = goal.expand(mu0.shape[0], *goal.shape[1:])
+        batch = mu0.shape[0]
+        self.mu, self.a, self.goal = mu0.clone(), torch.zeros_like(mu0), goal
+        self.sigma_v = torch.full((batch,), self.params.sigma_v, dtype=mu0.dtype, device=mu0.device)
+        self.adapted = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
+        self.failed = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
+        self.messages = []
+        self.steps = 0
+
+    def step(self, observation) -> AgentStep:
+        """One iteration of Algorithm 1 on observation (B, 1, H, W) in [0, 1] (tensor or array)."""
+        if self.mu is None:
+            raise RuntimeError("Expected reset(mu0) before step(); got step() on an agent that was never reset")
+        p, t = self.params, self.steps
+        x_all = check_images(self.model, observation, self.mu, name="observation")
+        batch = self.mu.shape[0]
+        rows = None if not bool(self.failed.any()) else (~self.failed).nonzero().flatten()
+
+        def live(v):
+            return v if rows is None or v is None else v[rows]
+
+        visual_error = torch.full((batch,), math.nan, dtype=self.mu.dtype, device=self.mu.device)
+        goal_error = None if self.goal is None else visual_error.clone()
+        if rows is None or rows.numel() > 0:
+            mu, a, x, goal = live(self.mu), live(self.a), live(x_all), live(self.goal)
+            with eval_mode(self.model):
+                leaf, g = predict_with_graph(self.model, mu)
+                if t == 0:
+                    check_prediction(g, x, name="observation")
+                e_v = prediction_error(x, g)
+                err = mean_squared(e_v)
+                sigma, adapted = adapt_sigma_v(live(self.sigma_v), live(self.adapted), err, p.gamma,
+                                               p.error_threshold)
+                with_attractor = goal is not None and p.beta > 0
+                term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor)
+                attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu) if with_attractor else None
+            if self._scale is not None:
+                term = to_normalized(term, self._scale)
+                attr = None if attr is None else to_normalized(attr, self._scale)
+            new_mu = euler_step(mu, belief_derivative(term, attr, p.k), p.dt)
+            new_a = clip_action(euler_step(a, action_derivative(term, p.dt), p.dt), p.action_clip, p.dt)
+            bad_mu = ~torch.isfinite(new_mu).all(dim=1)
+            bad = bad_mu | ~torch.isfinite(new_a).all(dim=1)
+            if self._bounds is not None:
+                new_mu = torch.maximum(torch.minimum(new_mu, self._bounds[1]), self._bounds[0])
+            if bool(bad.any()):
+                live_ids = torch.arange(batch, device=bad.device) if rows is None else rows
+                failures = [(int(i), "belief" if bool(b) else "action") for i, b in zip(live_ids[bad], bad_mu[bad])]
+                if batch == 1:
+                    raise DivergenceError(divergence_message(0, t, failures[0][1]))
+                self.messages += [divergence_message(i, t, what) for i, what in failures]
+                new_mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
+                new_a = torch.where(bad[:, None], torch.zeros_like(new_a), new_a)
+            self._store(rows, new_mu, new_a, sigma, adapted, bad)
+            self._put(visual_error, rows, err)
+            if goal_error is not None:
+                self._put(goal_error, rows, mean_squared(goal - g.detach()))
+        self.steps += 1
+        action = gate_command(self.a, p.dt, p.min_command)
+        return AgentStep(mu=self.mu.clone(), action=action, visual_error=visual_error, goal_error=goal_error,
+                         failed=self.failed.clone())
+
+    def keep(self, rows) -> None:
+        """Go on with only the trials `rows` (indices into the current batch, in that order).
+
+        Benchmarks drop finished trials so that later steps cost less; messages keep their old
+        trial numbers.
+        """
+        if self.mu is None:
+            raise RuntimeError("Expected reset(mu0) before keep(); got keep() on an agent that was never reset")
+        rows = torch.as_tensor(rows, dtype=torch.long, device=self.mu.device)
+        for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, value[rows])
+
+    @staticmethod
+    def _put(full: torch.Tensor, rows, values: torch.Tensor) -> None:
+        if rows is None:
+            full.copy_(values)
+        else:
+            full[rows] = values
+
+    def _store(self, rows, mu, a, sigma, adapted, bad) -> None:
+        if rows is None:
+            self.mu, self.a, self.sigma_v, self.adapted = mu, a, sigma, adapted
+            self.failed = self.failed | bad
+        else:
+            for name, value in (("mu", mu), ("a", a), ("sigma_v", sigma), ("adapted", adapted)):
+                full = getattr(self, name).clone()
+                full[rows] = value
+                setattr(self, name, full)
+            self.failed = self.failed.clone()
+            self.failed[rows] = bad
+
+
+# -- closed loop ---------------------------------------------------------------------------------
+@dataclass
+class ClosedLoopLog:
+    """What `run_closed_loop` records, numpy arrays; T steps, B trials, n joints.
+
+    q, mu: (T + 1, B, n) joint angles of the worlds and beliefs (rad), row 0 the start.
+    action: (T, B, n) velocity commands sent (rad/s).
+    visual_error: (T, B) mean squared error x - g(mu) at each step.
+    goal_error: (T + 1, B, n) |q - q_goal| (rad); NaN when the goal was given as an image.
+    goal_image_error: (T + 1, B) mean squared error between the observation and the goal image.
+    failed: (B,) bool; messages: what failed, with trial and step.
+    """
+
+    q: np.ndarray
+    mu: np.ndarray
+    action: np.ndarray
+    visual_error: np.ndarray
+    goal_error: np.ndarray
+    goal_image_error: np.ndarray
+    failed: np.ndarray
+    messages: list[str]
+
+
+def _batch_array(value, batch: int, width: int, name: str) -> np.ndarray:
+    v = np.asarray(value.detach().cpu() if isinstance(value, torch.Tensor) else value, dtype=np.float64)
+    if v.ndim == 1:
+        v = v[None]
+    if v.shape != (batch, width):
+        raise ValueError(f"Expected {name} of shape ({batch}, {width}) (or ({width},) for one world); got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"Expected finite {name}; got {v}")
+    return v
+
+
+def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *,
+                    mu0: torch.Tensor | None = None) -> ClosedLoopLog:
+    """Drive one world or a list of B worlds with `agent` for `steps` steps of agent.params.dt.
+
+    worlds: objects with reset(q) -> obs (1, H, W), step(velocity, dt) -> obs and joint_angles
+        (e.g. renderers.NaoWorld).
+    q0: (B, n) or (n,) start angles (rad). goal: (B, n) / (n,) goal angles (rad; the goal image is
+        each world's observation there, as in the paper), (B, 1, H, W) / (1, H, W) goal images, or None.
+    mu0: (B, n) initial belief (tensor; sets device and dtype); None: q0 (the paper), on the
+        model's device in the default dtype.
+    """
+    worlds = list(worlds) if isinstance(worlds, (list, tuple)) else [worlds]
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"Expected steps as an int >= 1; got {steps!r}")
+    batch, n = len(worlds), len(agent.model.joint_names)
+    q0 = _batch_array(q0, batch, n, "q0")
+    goal_q, goal_images = None, None
+    if goal is not None:
+        shape = tuple(goal.shape) if hasattr(goal, "shape") else np.shape(goal)
+        if len(shape) in (1, 2):
+            goal_q = _batch_array(goal, batch, n, "goal")
+            goal_images = np.stack([w.reset(q) for w, q in zip(worlds, goal_q)])
+        else:
+            goal_images = np.asarray(goal.detach().cpu() if isinstance(goal, torch.Tensor) else goal)
+            goal_images = goal_images[None] if goal_images.ndim == 3 else goal_images
+    obs = np.stack([w.reset(q) for w, q in zip(worlds, q0)])
+    if mu0 is None:
+        device = getattr(agent.model, "device", torch.device("cpu"))
+        mu0 = torch.as_tensor(q0, dtype=torch.get_default_dtype(), device=device)
+    agent.reset(mu0, None if goal_images is None else torch.as_tensor(goal_images))
+    dt = agent.params.dt
+
+    qs, mus = [np.stack([w.joint_angles for w in worlds])], [agent.mu.detach().cpu().numpy()]
+    actions, vis_errors = [], []
+    goal_img_err = [] if goal_images is None else [((obs - goal_images) ** 2).reshape(batch, -1).mean(1)]
+    for _ in range(steps):
+        out = agent.step(torch.as_tensor(obs, dtype=agent.mu.dtype, device=agent.mu.device))
+        act = out.action.detach().cpu().numpy().astype(np.float64)
+        failed = out.failed.cpu().numpy()
+        obs = np.stack([o if f else w.step(a, dt) for w, a, o, f in zip(worlds, act, obs, failed)])
+        qs.append(np.stack([w.joint_angles for w in worlds]))
+        mus.append(out.mu.detach().cpu().numpy())
+        actions.append(act)
+        vis_errors.append(out.visual_error.detach().cpu().numpy())
+        if goal_images is not None:
+            goal_img_err.append(((obs - goal_images) ** 2).reshape(batch, -1).mean(1))
+        if failed.all():
+            break
+    q = np.stack(qs)
+    goal_error = np.abs(q - goal_q[None]) if goal_q is not None else np.full(q.shape, np.nan)
+    goal_image_error = np.stack(goal_img_err) if goal_img_err else np.full(q.shape[:2], np.nan)
+    return ClosedLoopLog(q=q, mu=np.stack(mus), action=np.stack(actions), visual_error=np.stack(vis_errors),
+                         goal_error=goal_error, goal_image_error=goal_image_error,
+                         failed=agent.failed.cpu().numpy(), messages=list(agent.messages))

@@ -1,0 +1,73 @@
+"""Command line of the benchmark: `pixelai benchmark` and `python experiments/compare_models.py`."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+QUICK = dict(cores=4, tests_per_core=2, perception_steps=400, action_steps=300)
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--quick", action="store_true",
+                    help=f"a short run ({QUICK['cores']} cores x {QUICK['tests_per_core']} tests, "
+                         f"{QUICK['perception_steps']} perception / {QUICK['action_steps']} action steps) "
+                         "unless those options are given")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="results directory; rerun with the same one to resume (default: results/<date-time>)")
+    ap.add_argument("--models", nargs="+", default=["decoder", "silhouette"],
+                    help="forward models by registry name (default: %(default)s)")
+    ap.add_argument("--tasks", nargs="+", default=["perception", "action"], choices=["perception", "action"],
+                    help="what to run (default: both)")
+    ap.add_argument("--levels", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3],
+                    help="benchmark levels (default: all)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the trial set and of the camera noise (default: %(default)s)")
+    ap.add_argument("--cores", type=int, default=None, help="number of cores (default 50; --quick: 4)")
+    ap.add_argument("--tests-per-core", type=int, default=None, help="tests per core and level (default 10; --quick: 2)")
+    ap.add_argument("--perception-steps", type=int, default=None, help="perception steps (default 5000; --quick: 400)")
+    ap.add_argument("--action-steps", type=int, default=None, help="action steps (default 1500; --quick: 300)")
+    ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
+    ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
+    ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")
+    ap.add_argument("--device", default="cpu", help="torch device for the models, e.g. cpu or cuda (default: %(default)s)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def config_from_args(args):
+    from ..registry import available_forward_models
+    from .run import BenchmarkConfig
+    from .trials import TrialConfig
+
+    unknown = sorted(set(args.models) - set(available_forward_models()))
+    if unknown:
+        raise SystemExit(f"Expected model names from {available_forward_models()}; got {unknown}")
+
+    def pick(value, key, full):
+        return value if value is not None else (QUICK[key] if args.quick else full)
+
+    trials = TrialConfig(n_cores=pick(args.cores, "cores", 50), tests_per_core=pick(args.tests_per_core, "tests_per_core", 10),
+                         seed=args.seed, noise_std=args.noise_std)
+    return BenchmarkConfig(models=tuple(args.models), tasks=tuple(args.tasks), levels=tuple(args.levels), trials=trials,
+                           perception_steps=pick(args.perception_steps, "perception_steps", 5000),
+                           action_steps=pick(args.action_steps, "action_steps", 1500),
+                           early_exit=not args.no_early_exit, chunk=args.chunk, device=args.device)
+
+
+def run_from_args(args) -> int:
+    from .run import run_benchmark
+
+    cfg = config_from_args(args)
+    out = args.out or Path("results") / time.strftime("%Y%m%d-%H%M%S")
+    run_benchmark(out, cfg, show_progress=not args.quiet)
+    print((out / "summary.md").read_text())
+    print(f"results in {out} (summary.md, summary.json, trials.csv, plots/)")
+    return 0
+
+
+def add_benchmark_parser(sub) -> None:
+    b = sub.add_parser("benchmark", help="run the paper's benchmark for one or more forward models",
+                       description="The paper's benchmark (3 levels, perception and action) for the chosen models "
+                                   "on the same trials; writes a results directory with tables and plots.")
+    add_arguments(b)
+    b.set_defaults(func=run_from_args)

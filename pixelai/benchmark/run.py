@@ -1,0 +1,194 @@
+"""Run the benchmark for several models into one results directory, resumably.
+
+Layout of a results directory:
+    config.json        configuration, seeds, commit, machine, versions
+    trials.npz         the trial set (cores, starts, core images), shared by every model
+    chunks/*.npz       finished chunks (model, task, level, chunk), written atomically
+    trials.csv         one row per trial and model
+    summary.json/.md   metrics per model, task and level, beside the paper's Table 2
+    plots/*.png        error curves and example trials
+Rerunning with the same directory and configuration skips every finished chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..data import git_commit
+from ..registry import load_forward_model
+from .metrics import summarise_action, summarise_perception
+from .params import benchmark_params
+from .runner import run_action, run_perception
+from .trials import TrialConfig, load_or_build
+
+TASKS = ("perception", "action")
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """What to run. Defaults: the paper's full benchmark (50 cores x 10 tests x 3 levels)."""
+
+    models: tuple[str, ...] = ("decoder", "silhouette")
+    tasks: tuple[str, ...] = TASKS
+    levels: tuple[int, ...] = (1, 2, 3)
+    trials: TrialConfig = field(default_factory=TrialConfig)
+    perception_steps: int = 5000
+    action_steps: int = 1500
+    early_exit: bool = True
+    chunk: int = 100
+    device: str = "cpu"
+
+    def __post_init__(self):
+        bad_tasks = set(self.tasks) - set(TASKS)
+        if bad_tasks or not self.tasks:
+            raise ValueError(f"Expected tasks among {TASKS}; got {self.tasks}")
+        if not self.levels or set(self.levels) - {1, 2, 3}:
+            raise ValueError(f"Expected levels among (1, 2, 3); got {self.levels}")
+        if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
+            raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
+                             f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["models"], d["tasks"], d["levels"] = list(self.models), list(self.tasks), list(self.levels)
+        return d
+
+
+def _atomic_npz(path: Path, **arrays) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _provenance(cfg: BenchmarkConfig) -> dict:
+    return {"config": cfg.to_json(), "seed": cfg.trials.seed, "commit": git_commit(), "machine": platform.platform(),
+            "processor": platform.processor(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
+
+
+def _check_config(out: Path, cfg: BenchmarkConfig) -> None:
+    path = out / "config.json"
+    if path.is_file():
+        old = json.loads(path.read_text())["config"]
+        if old != cfg.to_json():
+            raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got {old} there "
+                             f"and {cfg.to_json()} now. Use another --out.")
+    atomic_text(path, json.dumps(_provenance(cfg), indent=2))
+
+
+def _run_chunk(model, name, task, level, cfg, trials, rows, world):
+    target, starts = trials.trials(level)
+    target, starts = target[rows], starts[rows]
+    truth = trials.cores[target]
+    images = trials.core_images[target]
+    params = benchmark_params(name, task, level)
+    t0 = time.perf_counter()
+    if task == "perception":
+        res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
+                             device=cfg.device)
+    else:
+        res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
+                         device=cfg.device)
+    res["seconds"] = time.perf_counter() - t0
+    res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
+    res["params"] = json.dumps(asdict(params))
+    return res
+
+
+def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_progress: bool = True) -> dict:
+    """Run (or resume) every (model, task, level) of cfg into out_dir; returns the summary."""
+    from renderers.nao_world import NaoWorld
+
+    out = Path(out_dir)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    _check_config(out, cfg)
+    trials = load_or_build(out / "trials.npz", cfg.trials)
+    n = trials.cores.shape[0] * trials.starts[1].shape[1]
+    chunks = [np.arange(i, min(i + cfg.chunk, n)) for i in range(0, n, cfg.chunk)]
+    world = NaoWorld(noise_std=cfg.trials.noise_std, seed=cfg.trials.seed + 1) if "action" in cfg.tasks else None
+    try:
+        for name in cfg.models:
+            model = load_forward_model(name).to(cfg.device).eval()
+            for task in cfg.tasks:
+                for level in cfg.levels:
+                    todo = [(i, rows) for i, rows in enumerate(chunks)
+                            if not (out / "chunks" / f"{name}_{task}_L{level}_{i:03d}.npz").is_file()]
+                    bar = tqdm(total=n, initial=n - sum(len(r) for _, r in todo), disable=not show_progress,
+                               desc=f"{name} {task} level {level}", unit="trial")
+                    for i, rows in todo:
+                        res = _run_chunk(model, name, task, level, cfg, trials, rows, world)
+                        _atomic_npz(out / "chunks" / f"{name}_{task}_L{level}_{i:03d}.npz",
+                                    **{k: (np.array(v) if not isinstance(v, list) else np.array(v, dtype=str))
+                                       for k, v in res.items()})
+                        bar.update(len(rows))
+                    bar.close()
+    finally:
+        if world is not None:
+            world.close()
+    from .report import write_report
+
+    return write_report(out, cfg, trials)
+
+
+def load_results(out: Path, name: str, task: str, level: int) -> dict | None:
+    """Concatenate the chunks of one (model, task, level); None when none has run."""
+    files = sorted((out / "chunks").glob(f"{name}_{task}_L{level}_*.npz"))
+    if not files:
+        return None
+    parts = [dict(np.load(f, allow_pickle=False)) for f in files]
+    merged = {}
+    for key in parts[0]:
+        if parts[0][key].ndim == 0:
+            merged[key] = [p[key] for p in parts]
+        elif key in ("visual_error", "joint_error", "belief_error"):
+            merged[key] = np.concatenate([p[key] for p in parts], axis=1)
+        else:
+            merged[key] = np.concatenate([p[key] for p in parts], axis=0)
+    return merged
+
+
+def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
+    summary = {"provenance": json.loads((out / "config.json").read_text()), "results": {}}
+    for name in cfg.models:
+        for task in cfg.tasks:
+            for level in cfg.levels:
+                r = load_results(out, name, task, level)
+                if r is None:
+                    continue
+                if task == "perception":
+                    s = summarise_perception(r["mu"], r["truth"], r["steps"], r["failed"])
+                else:
+                    s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
+                s["seconds"] = float(np.sum(r["seconds"]))
+                s["params"] = json.loads(str(r["params"][0]))
+                summary["results"].setdefault(name, {}).setdefault(task, {})[str(level)] = s
+    return summary
+

@@ -1,0 +1,97 @@
+"""Run one chunk of benchmark trials with one forward model: perception or action.
+
+Perception: the arm is at the core (the observation is the core's image), the belief starts at
+the test pose; up to `steps` Euler steps, with the engine's per-trial early exit.
+Action: the goal image is the view at the core; arm and belief start at the test pose; the
+world executes the agent's commands (clip, minimum command and limits); a trial stops early once
+its arm has not moved for `patience` steps (every command below the minimum) after `min_steps`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..agent import ActiveInferenceAgent
+from ..inference_params import InferenceParams
+from ..perception import perceive
+
+
+def _forward_fill(history: np.ndarray) -> np.ndarray:
+    """(T, B) with NaN after a trial stopped -> its last value carried forward."""
+    out = history.copy()
+    for t in range(1, len(out)):
+        gap = np.isnan(out[t])
+        out[t, gap] = out[t - 1, gap]
+    return out
+
+
+def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarray, params: InferenceParams,
+                   steps: int, *, early_exit: bool = True, device="cpu") -> dict:
+    """images (B, 1, 56, 80), mu0 and q_true (B, 4) rad -> per-trial results and curves.
+
+    Returns mu (B, 4), steps (B,), converged, failed (B,), visual_error (T, B) and
+    joint_error (T, B) = ||mu_t - q_true||_2 in degrees (both carried forward after an exit).
+    """
+    x = torch.as_tensor(images, dtype=torch.float32, device=device)
+    m0 = torch.as_tensor(mu0, dtype=torch.float32, device=device)
+    res = perceive(model, x, m0, params, steps, history=True, early_exit=early_exit)
+    mu_hist = res.mu_history.double().cpu().numpy()
+    joint_err = np.degrees(np.linalg.norm(mu_hist - q_true[None], axis=2))
+    return {"mu": res.mu.double().cpu().numpy(), "steps": res.steps_run.cpu().numpy(),
+            "converged": res.converged.cpu().numpy(), "failed": res.failed.cpu().numpy(),
+            "visual_error": _forward_fill(res.error_history.double().cpu().numpy()).astype(np.float32),
+            "joint_error": joint_err.astype(np.float32), "messages": list(res.messages)}
+
+
+def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np.ndarray, params: InferenceParams,
+               steps: int, *, early_exit: bool = True, patience: int = 30, min_steps: int = 50, device="cpu",
+               progress=None) -> dict:
+    """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
+
+    goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad. Returns q and mu (B, 4) at the end,
+    steps (B,), failed (B,), visual_error (T, B) (x - g(mu)), joint_error (T, B) = ||q_t - q_goal||
+    and belief_error (T, B) = ||mu_t - q_goal|| in degrees (carried forward after a stop).
+    """
+    from renderers.nao_world import apply_velocity
+
+    batch = len(q0)
+    agent = ActiveInferenceAgent(model, params)
+    agent.reset(torch.as_tensor(q0, dtype=torch.float32, device=device),
+                goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device))
+    q = np.asarray(q0, dtype=np.float64).copy()
+    mu = q.copy()
+    ids = np.arange(batch)
+    still = np.zeros(batch, dtype=np.int64)
+    out_steps = np.full(batch, steps)
+    vis = np.full((steps, batch), np.nan)
+    jerr = np.full((steps, batch), np.nan)
+    berr = np.full((steps, batch), np.nan)
+    for t in range(steps):
+        obs = np.stack([world.reset(qi) for qi in q[ids]])
+        out = agent.step(torch.as_tensor(obs, device=device))
+        act = out.action.double().cpu().numpy()
+        q_new = apply_velocity(q[ids], act, params.dt)
+        still[ids] = np.where(np.all(q_new == q[ids], axis=1), still[ids] + 1, 0)
+        q[ids] = q_new
+        mu[ids] = out.mu.double().cpu().numpy()
+        vis[t, ids] = out.visual_error.double().cpu().numpy()
+        jerr[t, ids] = np.degrees(np.linalg.norm(q[ids] - q_goal[ids], axis=1))
+        berr[t, ids] = np.degrees(np.linalg.norm(mu[ids] - q_goal[ids], axis=1))
+        failed = out.failed.cpu().numpy()
+        done = failed | ((still[ids] >= patience) & (t + 1 >= min_steps) if early_exit else failed)
+        if progress is not None:
+            progress.update(int(done.sum()) if t + 1 < steps else len(ids))
+        if done.any():
+            out_steps[ids[done]] = t + 1
+            keep = ~done
+            if failed.any():
+                mu[ids[failed]] = np.nan
+            ids = ids[keep]
+            agent.keep(np.flatnonzero(keep))
+            if len(ids) == 0:
+                break
+    failed_all = np.isnan(mu).any(axis=1)
+    return {"q": q, "mu": mu, "steps": out_steps, "failed": failed_all, "messages": list(agent.messages),
+            "visual_error": _forward_fill(vis).astype(np.float32), "joint_error": _forward_fill(jerr).astype(np.float32),
+            "belief_error": _forward_fill(berr).astype(np.float32)}

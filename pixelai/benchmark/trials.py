@@ -1,0 +1,140 @@
+"""The paper's benchmark trials: cores from the authors' Gaussian and 10 tests per core and level.
+
+Level 1: one random joint perturbed by +-U[5, 10] deg; level 2: all four joints, each
++-U[5, 10] deg; the sign flips where the perturbed angle would cross a limit. Level 3: the
+start is another core. Cores are kept only if the arm covers > 4 % of the image in the world.
+A trial set is generated once per seed and saved, so every model sees the same trials.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+
+LEVELS = (1, 2, 3)
+_LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
+_UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """How many trials, from which seed; perturbations in degrees."""
+
+    n_cores: int = 50
+    tests_per_core: int = 10
+    seed: int = 0
+    min_coverage: float = 0.04
+    perturbation_deg: tuple[float, float] = (5.0, 10.0)
+    noise_std: float = 0.007
+
+    def __post_init__(self):
+        if self.n_cores < 2 or self.tests_per_core < 1:
+            raise ValueError(f"Expected n_cores >= 2 and tests_per_core >= 1; got {self.n_cores}, {self.tests_per_core}")
+        lo, hi = self.perturbation_deg
+        if not 0 < lo <= hi:
+            raise ValueError(f"Expected 0 < perturbation_deg[0] <= perturbation_deg[1]; got {self.perturbation_deg}")
+
+
+@dataclass
+class TrialSet:
+    """cores (C, 4) rad; starts[level] (C, T, 4) rad; core_images (C, 1, 56, 80) float32 —
+    the observation of each core in the world (pixel noise from the trial seed)."""
+
+    config: TrialConfig
+    cores: np.ndarray
+    starts: dict[int, np.ndarray]
+    core_images: np.ndarray
+    start_core: np.ndarray  # (C, T) index of the core a level-3 start comes from
+
+    def trials(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """Flattened (target core index (N,), start angles (N, 4)) of one level, N = C * T."""
+        if level not in LEVELS:
+            raise ValueError(f"Expected level in {LEVELS}; got {level!r}")
+        c, t = self.starts[level].shape[:2]
+        return np.repeat(np.arange(c), t), self.starts[level].reshape(c * t, -1)
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez_compressed(tmp, cores=self.cores, core_images=self.core_images, start_core=self.start_core,
+                                config=np.array(json.dumps(asdict(self.config))),
+                                **{f"starts_{k}": v for k, v in self.starts.items()})
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path) -> "TrialSet":
+        with np.load(path, allow_pickle=False) as f:
+            cfg = json.loads(str(f["config"]))
+            cfg["perturbation_deg"] = tuple(cfg["perturbation_deg"])
+            return cls(TrialConfig(**cfg), f["cores"], {k: f[f"starts_{k}"] for k in LEVELS}, f["core_images"],
+                       f["start_core"])
+
+
+def perturb(core: np.ndarray, joints, rng, lo_deg: float, hi_deg: float) -> np.ndarray:
+    """core (4,) with each joint in `joints` moved by +-U[lo, hi] deg; the sign flips at a limit."""
+    q = core.copy()
+    for j in joints:
+        delta = np.radians(rng.uniform(lo_deg, hi_deg)) * rng.choice((-1.0, 1.0))
+        if not _LOWER[j] <= q[j] + delta <= _UPPER[j]:
+            delta = -delta
+        q[j] = np.clip(q[j] + delta, _LOWER[j], _UPPER[j])
+    return q
+
+
+def build_trial_set(cfg: TrialConfig = TrialConfig()) -> TrialSet:
+    """Draw cores (kept when in view) and the tests of every level, from cfg.seed."""
+    from renderers.nao_world import NaoWorld
+
+    rng = np.random.default_rng(cfg.seed)
+    cores, images = [], []
+    with NaoWorld(noise_std=cfg.noise_std, seed=cfg.seed) as world:
+        while len(cores) < cfg.n_cores:
+            q = rng.multivariate_normal(NAO_GAUSSIAN_MEAN, NAO_GAUSSIAN_COV)
+            if np.any(q < _LOWER) or np.any(q > _UPPER):
+                continue
+            obs = world.reset(q)
+            if world.arm_coverage() > cfg.min_coverage:
+                cores.append(q)
+                images.append(obs)
+    cores = np.array(cores)
+    c, t = cfg.n_cores, cfg.tests_per_core
+    lo, hi = cfg.perturbation_deg
+    starts = {1: np.empty((c, t, 4)), 2: np.empty((c, t, 4)), 3: np.empty((c, t, 4))}
+    start_core = np.empty((c, t), dtype=np.int64)
+    for i, core in enumerate(cores):
+        others = [j for j in range(c) if j != i]
+        start_core[i] = rng.choice(others, size=t, replace=t > len(others))  # different cores where possible
+        starts[3][i] = cores[start_core[i]]
+        for k in range(t):
+            starts[1][i, k] = perturb(core, [rng.integers(4)], rng, lo, hi)
+            starts[2][i, k] = perturb(core, range(4), rng, lo, hi)
+    return TrialSet(cfg, cores, starts, np.array(images, dtype=np.float32), start_core)
+
+
+def load_or_build(path, cfg: TrialConfig) -> TrialSet:
+    """The saved trial set at `path` if it was built with cfg, else build and save it."""
+    path = Path(path)
+    if path.is_file():
+        ts = TrialSet.load(path)
+        if ts.config == cfg:
+            return ts
+        raise ValueError(f"Expected the trial set in {path} to be built with {cfg}; got {ts.config}. "
+                         "Use another results directory or delete the file.")
+    ts = build_trial_set(cfg)
+    ts.save(path)
+    return ts

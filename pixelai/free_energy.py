@@ -1,0 +1,120 @@
+"""The terms of the PixelAI update (paper section 3, Algorithm 1), one function per term.
+
+Shapes: mu (B, n) rad; images x, rho, g (B, C, H, W) in [0, 1]; per-trial scalars (B,) or
+floats. Batch rows never mix: every function acts row by row. Equation names are the paper's
+labels (eq:df_dmu, eq:df_da, eq:attractor, eq:derv_exp) and the lines of Algorithm 1.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _per_row(value, like: torch.Tensor) -> torch.Tensor | float:
+    """A float, or a (B,) tensor reshaped to broadcast against `like` (B, ...)."""
+    if isinstance(value, torch.Tensor):
+        return value.reshape(-1, *([1] * (like.ndim - 1)))
+    return value
+
+
+def predict_with_graph(model, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The single forward pass of a step (Alg. 1, line 4): (leaf mu (B, n), g(mu) (B, C, H, W)).
+
+    The leaf requires grad, so both gradient terms below come from this one graph.
+    """
+    leaf = mu.detach().requires_grad_(True)
+    return leaf, model(leaf)
+
+
+def prediction_error(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """e_v = x_v - g(mu) (Alg. 1, line 6), (B, C, H, W); g is detached."""
+    return x - g.detach()
+
+
+def mean_squared(e: torch.Tensor) -> torch.Tensor:
+    """Mean over pixels of e^2, (B,): the visual error that is logged and thresholded."""
+    return e.pow(2).flatten(1).mean(dim=1)
+
+
+def visual_free_energy(x: torch.Tensor, g: torch.Tensor, sigma_v) -> torch.Tensor:
+    """F_g = sum_k (x_k - g_k(mu))^2 / (2 Sigma_v) (B,): minus the log-likelihood ln p(x_v | mu)
+    without its constant (section 3.1). Its gradient -dF_g/dmu is `perception_term`."""
+    return (x - g).pow(2).flatten(1).sum(dim=1) / (2 * sigma_v)
+
+
+def attractor_free_energy(rho: torch.Tensor, g: torch.Tensor, beta: float, sigma_mu: float) -> torch.Tensor:
+    """F_f = beta / (2 Sigma_mu) * sum_k (rho_k - g_k(mu))^2 (B,): the dynamics term with the
+    paper's simplifications (mu^[1] = 0, df/dmu ~ -1, section 3.3). Its gradient is `attractor_term`."""
+    return beta * (rho - g).pow(2).flatten(1).sum(dim=1) / (2 * sigma_mu)
+
+
+def perception_term(g: torch.Tensor, mu: torch.Tensor, e_v: torch.Tensor, sigma_v, *,
+                    retain_graph: bool = False) -> torch.Tensor:
+    """dg/dmu^T Sigma_v^-1 e_v = -dF_g/dmu (eq:df_dmu, eq:derv_exp), (B, n) per radian.
+
+    One backward pass: torch.autograd.grad of sum(g * e_v / Sigma_v) with the weights held fixed.
+    g comes from `predict_with_graph` and mu is its leaf; sigma_v is a float or (B,).
+    """
+    weight = e_v.detach() / _per_row(sigma_v, e_v)
+    (grad,) = torch.autograd.grad((g * weight).sum(), mu, retain_graph=retain_graph)
+    return grad
+
+
+def attractor_term(g: torch.Tensor, mu: torch.Tensor, rho: torch.Tensor, beta: float,
+                   sigma_mu: float) -> torch.Tensor:
+    """dg/dmu^T beta (rho - g(mu)) / Sigma_mu = -dF_f/dmu (eq:attractor; Alg. 1, lines 10-11), (B, n).
+
+    A second vector-Jacobian product on the graph of the same forward pass.
+    """
+    weight = beta * (rho - g.detach()) / sigma_mu
+    (grad,) = torch.autograd.grad((g * weight).sum(), mu)
+    return grad
+
+
+def to_normalized(term: torch.Tensor, input_scale: torch.Tensor) -> torch.Tensor:
+    """A gradient per radian (B, n) -> per unit of the normalised input: term / input_scale (n,).
+
+    input_scale = d(normalised)/d(rad), so dg/dmu_n = dg/dmu / input_scale: the gradient the
+    released experiments applied directly to the angles (gradient_space="normalized").
+    """
+    return term / input_scale
+
+
+def belief_derivative(perception: torch.Tensor, attractor: torch.Tensor | None, k: float) -> torch.Tensor:
+    """mu_dot = K dg^T e_v / Sigma_v (+ dg^T beta (rho - g) / Sigma_mu) (Alg. 1, lines 7 and 11), (B, n)."""
+    mu_dot = k * perception
+    return mu_dot if attractor is None else mu_dot + attractor
+
+
+def action_derivative(perception: torch.Tensor, dt: float) -> torch.Tensor:
+    """a_dot = -(dg^T e_v / Sigma_v) dt (eq:df_da with dq/da = dt; Alg. 1, line 8), (B, n)."""
+    return -perception * dt
+
+
+def euler_step(value: torch.Tensor, derivative: torch.Tensor, dt: float) -> torch.Tensor:
+    """First-order Euler: value + dt * derivative (Alg. 1, line 13), for mu and for a."""
+    return value + dt * derivative
+
+
+def clip_action(a: torch.Tensor, action_clip: float, dt: float) -> torch.Tensor:
+    """Clamp the velocity a (B, n, rad/s) so that |a dt| <= action_clip (rad per step; section 4.3)."""
+    bound = action_clip / dt
+    return a.clamp(-bound, bound)
+
+
+def gate_command(a: torch.Tensor, dt: float, min_command: float) -> torch.Tensor:
+    """The velocity actually sent: a where |a dt| >= min_command (rad), 0 elsewhere, (B, n)."""
+    return torch.where((a * dt).abs() >= min_command, a, torch.zeros_like(a))
+
+
+def adapt_sigma_v(sigma_v: torch.Tensor, adapted: torch.Tensor, error: torch.Tensor, gamma: float,
+                  threshold: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sigma_v <- gamma Sigma_v once per trial, the first time error <= threshold (section 4.3).
+
+    sigma_v (B,), adapted (B,) bool (already changed), error (B,) mean squared visual error.
+    Returns (sigma_v, adapted), new tensors.
+    """
+    if threshold is None:
+        return sigma_v, adapted
+    crossing = (error <= threshold) & ~adapted
+    return torch.where(crossing, sigma_v * gamma, sigma_v), adapted | crossing

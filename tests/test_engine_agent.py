@@ -1,0 +1,222 @@
+"""Active inference: the agent and the closed loop on toy models and an integrator world."""
+
+
+import numpy as np
+import pytest
+import torch
+
+from pixelai import ActiveInferenceAgent, DivergenceError, ForwardModel, InferenceParams, run_closed_loop
+
+JOINTS = ("LShoulderPitch", "LShoulderRoll")
+
+
+class LinearModel(ForwardModel):
+    """g(mu) = A mu + 0.5 on a 3x4 image; the attractor's free energy has its minimum at the goal."""
+
+    joint_names = JOINTS
+    image_shape = (3, 4)
+
+    def __init__(self):
+        super().__init__()
+        gen = torch.Generator().manual_seed(0)
+        self.register_buffer("A", (torch.rand(12, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
+
+    def predict(self, mu):
+        return (mu @ self.A.T.to(mu.dtype) + 0.5).reshape(-1, 1, *self.image_shape)
+
+
+class PoisonModel(LinearModel):
+    """NaN wherever mu_0 > 1."""
+
+    def predict(self, mu):
+        return super().predict(mu) + 0.0 * torch.log(1.0 - mu[:, :1]).reshape(-1, 1, 1, 1)
+
+
+class IntegratorWorld:
+    """q <- q + a dt, seen through a forward model: observation g(q) (1, H, W)."""
+
+    def __init__(self, model):
+        self.model = model
+        self.q = None
+
+    def reset(self, q):
+        self.q = np.array(q, dtype=np.float64)
+        return self.observation()
+
+    def step(self, velocity, dt):
+        self.q = self.q + np.asarray(velocity) * dt
+        return self.observation()
+
+    def observation(self):
+        with torch.no_grad():
+            return self.model(torch.tensor(self.q)[None])[0].numpy()
+
+    @property
+    def joint_angles(self):
+        return self.q.copy()
+
+
+PARAMS = InferenceParams(sigma_v=1e-3, beta=100.0, k=0.1, dt=0.1)  # toy scale; clip 2 deg, min command 0.002 rad
+Q0, GOAL = np.array([0.2, 0.1]), np.array([0.4, 0.3])
+
+
+def closed_loop(model=None, q0=Q0, goal=GOAL, steps=600, params=PARAMS, **kw):
+    model = model or LinearModel()
+    worlds = [IntegratorWorld(LinearModel()) for _ in range(np.atleast_2d(q0).shape[0])]
+    q0_t = torch.as_tensor(np.atleast_2d(q0), dtype=torch.float64)
+    return run_closed_loop(ActiveInferenceAgent(model, params), worlds, q0, goal, steps, mu0=q0_t, **kw)
+
+
+def test_attractor_drives_belief_and_integrator_to_the_goal():
+    log = closed_loop()
+    assert log.q.shape == (601, 1, 2) and log.mu.shape == (601, 1, 2) and log.action.shape == (600, 1, 2)
+    assert log.visual_error.shape == (600, 1) and log.goal_image_error.shape == (601, 1)
+    np.testing.assert_allclose(log.q[-1, 0], GOAL, atol=0.01)
+    np.testing.assert_allclose(log.mu[-1, 0], GOAL, atol=0.01)
+    np.testing.assert_allclose(log.goal_error, np.abs(log.q - GOAL))
+    assert log.goal_error[-1].max() < 0.1 * log.goal_error[0].max()
+    assert log.goal_image_error[-1, 0] < 1e-3 * log.goal_image_error[0, 0]
+    np.testing.assert_allclose(log.q[1:], log.q[:-1] + log.action * PARAMS.dt)  # what was sent was executed
+    assert not log.failed.any() and log.messages == []
+
+
+def test_goal_image_gives_the_same_run_as_goal_angles():
+    model = LinearModel()
+    goal_image = IntegratorWorld(model).reset(GOAL)
+    by_angles, by_image = closed_loop(model, steps=50), closed_loop(model, goal=goal_image, steps=50)
+    np.testing.assert_allclose(by_image.q, by_angles.q)
+    assert np.isnan(by_image.goal_error).all()
+    np.testing.assert_allclose(by_image.goal_image_error, by_angles.goal_image_error)
+
+
+def test_action_clip_and_minimum_command_hold():
+    log = closed_loop(q0=np.array([-0.3, -0.2]), goal=np.array([0.5, 0.6]))  # far: the clip acts
+    np.testing.assert_allclose(log.q[-1, 0], [0.5, 0.6], atol=0.01)
+    step = np.abs(log.action * PARAMS.dt)
+    assert step.max() <= PARAMS.action_clip + 1e-12
+    assert np.isclose(step, PARAMS.action_clip).any()  # the clip was active
+    sent = step[step > 0]
+    assert sent.min() >= PARAMS.min_command
+    assert (step == 0).any()  # and so was the minimum command
+
+
+def test_one_step_is_algorithm_1():
+    model, p = LinearModel(), InferenceParams(sigma_v=0.5, beta=2.0, sigma_mu=4.0, k=0.3, dt=0.1, min_command=0.0)
+    A = model.A
+    mu0, q = torch.tensor([[0.1, 0.2]], dtype=torch.float64), torch.tensor([[0.15, 0.1]], dtype=torch.float64)
+    rho = model(torch.tensor([[0.3, 0.3]], dtype=torch.float64)).detach()
+    x = model(q).detach()
+    agent = ActiveInferenceAgent(model, p)
+    agent.reset(mu0, goal=rho)
+    out = agent.step(x)
+    g = model(mu0).detach()
+    e_v, e_f = (x - g).flatten(1), p.beta * (rho - g).flatten(1)
+    mu_dot = p.k * e_v @ A / p.sigma_v + e_f @ A / p.sigma_mu
+    a_dot = -(e_v @ A / p.sigma_v) * p.dt
+    torch.testing.assert_close(out.mu, mu0 + p.dt * mu_dot)
+    torch.testing.assert_close(out.action, p.dt * a_dot)
+    torch.testing.assert_close(out.visual_error, (e_v ** 2).mean(1))
+    torch.testing.assert_close(out.goal_error, ((rho - g) ** 2).flatten(1).mean(1))
+    assert agent.steps == 1
+
+
+def test_without_goal_the_action_moves_the_arm_to_the_belief():
+    log = closed_loop(goal=None, steps=400, params=InferenceParams(sigma_v=1e-3, k=1e-3, dt=0.1))
+    np.testing.assert_allclose(log.q[-1, 0], log.mu[-1, 0], atol=0.01)
+    np.testing.assert_allclose(log.mu[-1, 0], Q0, atol=0.01)  # the belief stays (K small)
+    assert np.isnan(log.goal_image_error).all() and np.isnan(log.goal_error).all()
+
+
+def test_batch_equals_separate_runs():
+    q0 = np.array([[0.2, 0.1], [0.0, 0.3], [0.3, -0.1]])
+    goal = np.array([[0.4, 0.3], [0.1, 0.0], [0.2, 0.2]])
+    batch = closed_loop(q0=q0, goal=goal, steps=80)
+    for i in range(3):
+        single = closed_loop(q0=q0[i], goal=goal[i], steps=80)
+        np.testing.assert_allclose(batch.mu[:, i], single.mu[:, 0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(batch.q[:, i], single.q[:, 0], rtol=0, atol=1e-12)
+
+
+def test_shared_goal_image_is_broadcast():
+    model = LinearModel()
+    goal = torch.as_tensor(IntegratorWorld(model).reset(GOAL))[None]  # (1, 1, 3, 4)
+    agent = ActiveInferenceAgent(model, PARAMS)
+    agent.reset(torch.tensor([[0.2, 0.1], [0.0, 0.0]], dtype=torch.float64), goal=goal)
+    assert agent.goal.shape == (2, 1, 3, 4)
+
+
+# -- divergence and bad input ---------------------------------------------------------------------
+def test_divergence_raises_for_one_trial_and_is_reported_in_batches():
+    model = PoisonModel()
+    with pytest.raises(DivergenceError, match="trial 0 diverged at step 0: the belief"):
+        closed_loop(model, q0=[1.5, 0.0], steps=5)
+    log = closed_loop(model, q0=np.array([[0.2, 0.1], [1.5, 0.0]]), goal=np.array([[0.4, 0.3], [0.4, 0.3]]), steps=20)
+    assert log.failed.tolist() == [False, True]
+    assert log.messages == ["trial 1 diverged at step 0: the belief has NaN or inf (lower dt or K, or raise Sigma_v)"]
+    assert np.isnan(log.mu[1:, 1]).all() and np.isfinite(log.mu[:, 0]).all()
+    assert (log.action[:, 1] == 0).all() and (log.q[:, 1] == [1.5, 0.0]).all()  # the failed world is left alone
+    assert np.isnan(log.visual_error[1:, 1]).all()
+    np.testing.assert_allclose(log.q[:, 0], closed_loop(q0=[0.2, 0.1], steps=20).q[:, 0])
+
+
+def test_overflowing_update_is_named():
+    agent = ActiveInferenceAgent(LinearModel(), InferenceParams(sigma_v=1e-320, dt=0.1))  # e_v / Sigma_v overflows
+    agent.reset(torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(DivergenceError, match="trial 0 diverged at step 0: the belief"):
+        agent.step(torch.full((1, 1, 3, 4), 0.0, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("obs, match", [
+    (np.full((1, 1, 4, 3), 0.5), r"Expected observation of shape \(B=1, 1, 3, 4\); got shape \(1, 1, 4, 3\)"),
+    (np.full((1, 1, 3, 4), 2.0), r"Expected observation in \[0, 1\]; got values in \[2, 2\]"),
+    (np.full((1, 1, 3, 4), np.nan), r"Expected finite observation; got NaN or inf in rows \[0\]"),
+])
+def test_bad_observations_raise(obs, match):
+    agent = ActiveInferenceAgent(LinearModel(), PARAMS)
+    agent.reset(torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match=match):
+        agent.step(obs)
+
+
+def test_misuse_raises():
+    model = LinearModel()
+    with pytest.raises(RuntimeError, match="Expected reset"):
+        ActiveInferenceAgent(model, PARAMS).step(np.full((1, 1, 3, 4), 0.5))
+    agent = ActiveInferenceAgent(model, PARAMS)
+    with pytest.raises(ValueError, match=r"Expected goal of shape \(B=2, 1, 3, 4\); got shape \(2, 1, 4, 3\)"):
+        agent.reset(torch.zeros(2, 2, dtype=torch.float64), goal=torch.full((2, 1, 4, 3), 0.5))
+    with pytest.raises(ValueError, match="Expected a model with an input_scale"):
+        ActiveInferenceAgent(model, InferenceParams.paper("action", 1)).reset(torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="Expected params as an InferenceParams"):
+        ActiveInferenceAgent(model, {"sigma_v": 1.0})
+    with pytest.raises(ValueError, match=r"Expected q0 of shape \(1, 2\)"):
+        closed_loop(q0=[0.1, 0.2, 0.3])
+
+
+# -- the simulated NAO ----------------------------------------------------------------------------
+class NaoLinear(ForwardModel):
+    """A linear stand-in for the decoder at the NAO's image size (4 joints, 56x80)."""
+
+    def __init__(self):
+        super().__init__()
+        gen = torch.Generator().manual_seed(0)
+        self.register_buffer("A", torch.randn(56 * 80, 4, generator=gen) * 0.05)
+
+    def predict(self, mu):
+        return torch.sigmoid(mu @ self.A.T).reshape(-1, 1, 56, 80)
+
+
+def test_closed_loop_drives_nao_worlds():
+    pytest.importorskip("pybullet")
+    from renderers.nao_world import NaoWorld
+
+    q0 = np.array([[0.54229, -0.003462, 0.13411, -0.70217], [0.5, 0.1, 0.2, -0.8]])
+    goal = q0 + np.array([0.1, 0.05, -0.1, 0.1])
+    params = InferenceParams.tuned("action", 1)
+    with NaoWorld() as w0, NaoWorld() as w1:
+        log = run_closed_loop(ActiveInferenceAgent(NaoLinear(), params), [w0, w1], q0, goal, 3)
+    assert log.q.shape == (4, 2, 4) and log.goal_image_error.shape == (4, 2) and not log.failed.any()
+    np.testing.assert_allclose(log.q[0], q0)
+    lower, upper = NaoWorld.lower, NaoWorld.upper
+    np.testing.assert_allclose(log.q[1:], np.clip(log.q[:-1] + log.action * params.dt, lower, upper), atol=1e-12)
+    assert log.goal_image_error[0].min() > 0
