@@ -123,7 +123,8 @@ class ActiveInferenceAgent:
                 term = to_normalized(term, self._scale)
                 attr = None if attr is None else to_normalized(attr, self._scale)
             new_mu = euler_step(mu, belief_derivative(term, attr, p.k), p.dt)
-            new_a = clip_action(euler_step(a, action_derivative(term, p.dt), p.dt), p.action_clip, p.dt)
+            a_dot = action_derivative(term, p.dt, gate_command(a, p.dt, p.min_command), p.action_damping)
+            new_a = clip_action(euler_step(a, a_dot, p.dt), p.action_clip, p.dt)
             bad_mu = ~torch.isfinite(new_mu).all(dim=1)
             bad = bad_mu | ~torch.isfinite(new_a).all(dim=1)
             if self._bounds is not None:

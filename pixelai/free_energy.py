@@ -86,9 +86,17 @@ def belief_derivative(perception: torch.Tensor, attractor: torch.Tensor | None, 
     return mu_dot if attractor is None else mu_dot + attractor
 
 
-def action_derivative(perception: torch.Tensor, dt: float) -> torch.Tensor:
-    """a_dot = -(dg^T e_v / Sigma_v) dt (eq:df_da with dq/da = dt; Alg. 1, line 8), (B, n)."""
-    return -perception * dt
+def action_derivative(perception: torch.Tensor, dt: float, sent: torch.Tensor | None = None,
+                      damping: float = 0.0) -> torch.Tensor:
+    """a_dot = -(dg^T e_v / Sigma_v) dt (eq:df_da with dq/da = dt; Alg. 1, line 8), (B, n).
+
+    With damping lambda > 0 (an extension, InferenceParams.action_damping) the velocity state
+    is damped by the velocity actually sent, `sent` (B, n): a_dot -= lambda * sent. A joint
+    held still by the minimum command is not damped, so its a keeps integrating the error
+    until the command passes the minimum (no dead zone).
+    """
+    a_dot = -perception * dt
+    return a_dot if not damping else a_dot - damping * sent
 
 
 def euler_step(value: torch.Tensor, derivative: torch.Tensor, dt: float) -> torch.Tensor:
@@ -118,3 +126,36 @@ def adapt_sigma_v(sigma_v: torch.Tensor, adapted: torch.Tensor, error: torch.Ten
         return sigma_v, adapted
     crossing = (error <= threshold) & ~adapted
     return torch.where(crossing, sigma_v * gamma, sigma_v), adapted | crossing
+
+
+def jacobian_forward(model, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """g(mu) (B, P) and dg/dmu (B, P, n) by forward-mode AD: one pass of the model on n*B rows."""
+    import torch.autograd.forward_ad as fwAD
+
+    b, n = mu.shape
+    basis = torch.eye(n, dtype=mu.dtype, device=mu.device)
+    primal = mu.detach().repeat_interleave(n, dim=0)  # rows: trial 0 joint 0..n-1, trial 1 ...
+    tangent = basis.repeat(b, 1)
+    with fwAD.dual_level():
+        out = model(fwAD.make_dual(primal, tangent))
+        g, dg = fwAD.unpack_dual(out)
+    g = g.reshape(b, n, -1)[:, 0]
+    return g.detach(), dg.reshape(b, n, -1).transpose(1, 2).detach()
+
+
+def laplace_newton_step(jac: torch.Tensor, e_v: torch.Tensor, *, damping: float = 1e-3,
+                        max_step: float = 0.05) -> torch.Tensor:
+    """A Gauss-Newton (Levenberg-Marquardt) step on F_g (B, n) rad, an extension of Alg. 1.
+
+    Under the Laplace approximation the precision of q(z) is J^T Sigma_v^-1 J (J = dg/dmu,
+    (B, P, n)); stepping by its inverse times the perception term, (J^T J + damping
+    diag(J^T J) + eps)^-1 J^T e_v, makes every direction converge at the same rate, where the
+    plain gradient is slowed by the spread of J^T J's eigenvalues (about 1000 for the NAO arm).
+    Sigma_v cancels. Each joint's step is limited to +-max_step (rad, a trust region).
+    """
+    h = jac.transpose(1, 2) @ jac
+    grad = (jac.transpose(1, 2) @ e_v.flatten(1).unsqueeze(2)).squeeze(2)
+    diag = torch.diagonal(h, dim1=1, dim2=2)
+    eps = 1e-9 * diag.amax(dim=1, keepdim=True).clamp_min(1e-12)
+    step = torch.linalg.solve(h + torch.diag_embed(damping * diag + eps), grad)
+    return step.clamp(-max_step, max_step)

@@ -58,6 +58,10 @@ class InferenceParams:
     dt: Euler time step (s), > 0.
     action_clip: largest joint change per step (rad), |a| <= action_clip / dt; default 2 deg.
     min_command: smallest joint change sent (rad); components with |a * dt| below it are 0.
+    action_damping: lambda (1/s), a_dot = -(dg^T e_v / Sigma_v) dt - lambda * (velocity sent).
+        0 is the paper. The paper's a integrates the error twice (a, then q): an undamped
+        spring between q and mu. Gazebo's joint controllers damped it; a kinematic world does
+        not, so the project's tuned action presets set lambda > 0.
     gradient_space: "normalized" (divide dg/dmu^T e by the model's input_scale, as the authors)
         or "radians" (use it as it is).
     Change a field with `dataclasses.replace(params, field=value)` (validated again).
@@ -72,11 +76,13 @@ class InferenceParams:
     dt: float = 0.1
     action_clip: float = math.radians(2.0)
     min_command: float = 0.002
+    action_damping: float = 0.0
     gradient_space: str = "radians"
 
     def __post_init__(self):
         rules = {"sigma_v": "> 0", "k": "> 0", "beta": ">= 0", "sigma_mu": "> 0", "gamma": "> 0",
-                 "error_threshold": ">= 0", "dt": "> 0", "action_clip": "> 0", "min_command": ">= 0"}
+                 "error_threshold": ">= 0", "dt": "> 0", "action_clip": "> 0", "min_command": ">= 0",
+                 "action_damping": ">= 0"}
         for f in fields(self):
             if f.name not in rules or (f.name == "error_threshold" and self.error_threshold is None):
                 continue

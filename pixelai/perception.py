@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import torch
 
 from .constants import JOINT_LIMITS
-from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, mean_squared, perception_term,
-                          predict_with_graph, prediction_error, to_normalized)
+from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, jacobian_forward, laplace_newton_step,
+                          mean_squared, perception_term, predict_with_graph, prediction_error, to_normalized)
 from .inference_params import GRADIENT_SPACES, InferenceParams
 
 LIMIT_SLACK = 1e-6
@@ -164,9 +164,13 @@ def divergence_message(trial: int, step: int, what: str) -> str:
 
 
 # -- perception ----------------------------------------------------------------------------------
+METHODS = ("gradient", "newton")
+
+
 def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: int, *,
              history: bool = False, early_exit: bool = False, tol: float = 1e-4, patience: int = 20,
-             gradient_space: str | None = None, clamp_to_limits: bool = True) -> PerceptionResult:
+             gradient_space: str | None = None, clamp_to_limits: bool = True,
+             method: str = "gradient") -> PerceptionResult:
     """Batched perceptual inference: `steps` Euler steps of mu_dot = K dg/dmu^T e_v / Sigma_v.
 
     model: a ForwardModel (any module with joint_names mapping (B, n) rad to (B, C, H, W)).
@@ -175,6 +179,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     history: also return mu_history (T, B, n) and error_history (T, B).
     early_exit, tol (rad), patience (steps): the per-trial stop of the module docstring.
     gradient_space: overrides params.gradient_space ("radians" | "normalized").
+    method: "gradient" (the paper: mu += dt K dg^T e_v / Sigma_v) or "newton" (an extension:
+        the Laplace-Newton step of free_energy.laplace_newton_step, J from forward-mode AD; the
+        same fixed points, in tens of steps instead of thousands; dt, K and Sigma_v unused).
     A single trial (B = 1) that diverges raises DivergenceError; in a batch the trial is marked
     failed (mu NaN) and the others go on.
     """
@@ -185,6 +192,8 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     bad_patience = isinstance(patience, bool) or not isinstance(patience, int) or patience < 1
     if not (math.isfinite(tol) and tol > 0) or bad_patience:
         raise ValueError(f"Expected tol > 0 (rad) and patience an int >= 1; got {tol!r}, {patience!r}")
+    if method not in METHODS:
+        raise ValueError(f"Expected method in {METHODS}; got {method!r}")
     mu0 = check_beliefs(model, mu0, clamp_to_limits=clamp_to_limits)
     x_all = check_images(model, images, mu0)
     scale = gradient_scale(model, params.gradient_space if gradient_space is None else gradient_space, mu0)
@@ -212,7 +221,11 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
 
     with eval_mode(model):
         for t in range(steps):
-            leaf, g = predict_with_graph(model, mu)
+            if method == "newton":
+                g, jac = jacobian_forward(model, mu)
+                g = g.reshape(x.shape)
+            else:
+                leaf, g = predict_with_graph(model, mu)
             if t == 0:
                 check_prediction(g, x)
             e_v = prediction_error(x, g)
@@ -221,10 +234,13 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 sigma, now_adapted = adapt_sigma_v(sigma, adapted, error, params.gamma, params.error_threshold)
                 adapted_at[ids[now_adapted & ~adapted]] = t
                 adapted = now_adapted
-            term = perception_term(g, leaf, e_v, sigma)
-            if scale is not None:
-                term = to_normalized(term, scale)
-            new_mu = euler_step(mu, belief_derivative(term, None, params.k), params.dt)
+            if method == "newton":
+                new_mu = mu + laplace_newton_step(jac, e_v)
+            else:
+                term = perception_term(g, leaf, e_v, sigma)
+                if scale is not None:
+                    term = to_normalized(term, scale)
+                new_mu = euler_step(mu, belief_derivative(term, None, params.k), params.dt)
             bad = ~torch.isfinite(new_mu).all(dim=1)
             if bounds is not None:
                 new_mu = torch.maximum(torch.minimum(new_mu, bounds[1]), bounds[0])

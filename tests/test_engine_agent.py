@@ -220,3 +220,22 @@ def test_closed_loop_drives_nao_worlds():
     lower, upper = NaoWorld.lower, NaoWorld.upper
     np.testing.assert_allclose(log.q[1:], np.clip(log.q[:-1] + log.action * params.dt, lower, upper), atol=1e-12)
     assert log.goal_image_error[0].min() > 0
+
+
+def test_action_damping_settles_the_arm_faster():
+    """Without damping a integrates the error twice (a spring between q and mu, damped only
+    through the belief); damping by the velocity sent settles the arm at the goal sooner, and a
+    joint held by the minimum command still integrates until it moves (it ends at the goal)."""
+    from dataclasses import replace
+
+    undamped = closed_loop(steps=400)
+    damped = closed_loop(steps=400, params=replace(PARAMS, action_damping=1.0))
+    err_undamped = np.abs(undamped.q[:, 0] - GOAL).max(axis=1)
+    err_damped = np.abs(damped.q[:, 0] - GOAL).max(axis=1)
+    assert err_undamped[100] > 0.01 and err_damped[100] < 0.001
+    assert err_damped[-1] < 0.001 and np.ptp(damped.q[-100:], axis=0).max() < 1e-9
+
+
+def test_action_damping_is_validated():
+    with pytest.raises(ValueError, match="action_damping"):
+        InferenceParams(sigma_v=1.0, action_damping=-1.0)

@@ -318,3 +318,39 @@ def test_cuda_inputs_run_on_cuda():
     torch.testing.assert_close(res.mu.cpu(), ref.mu)
     with pytest.raises(ValueError, match="Expected mu0 on the model's device"):
         perceive(model, x, torch.zeros(1, 2, dtype=torch.float64), params(), 1)
+
+
+# -- the Laplace-Newton extension -----------------------------------------------------------------
+def test_forward_mode_jacobian_matches_autograd():
+    from pixelai.free_energy import jacobian_forward
+
+    model = TanhModel().eval()
+    mu = torch.tensor([[0.1, -0.2], [0.3, 0.05]], dtype=torch.float64)
+    g, jac = jacobian_forward(model, mu)
+    torch.testing.assert_close(g, model(mu).flatten(1))
+    for i in range(2):
+        ref = torch.autograd.functional.jacobian(lambda m: model(m[None]).flatten(), mu[i])
+        torch.testing.assert_close(jac[i], ref)
+
+
+def test_newton_reaches_the_linear_fixed_point_in_a_few_steps():
+    model = LinearModel()
+    x = (observation(model, [[0.2, -0.1]]) + 0.01 * torch.linspace(-1, 1, 12).reshape(1, 1, 3, 4)).clamp(0, 1)
+    mu0 = torch.tensor([[0.17, -0.08]], dtype=torch.float64)  # within one trust-region step (0.05 rad)
+    res = perceive(model, x, mu0, params(), 8, clamp_to_limits=False, method="newton", history=True)
+    mu_star = fixed_point(model, x)
+    torch.testing.assert_close(res.mu, mu_star, rtol=0, atol=1e-8)
+    # Levenberg-Marquardt damping 1e-3: the distance shrinks by about 1e-3 per step.
+    d = (res.mu_history[:, 0] - mu_star).abs().amax(dim=1)
+    assert d[0] < 2e-3 * (mu0 - mu_star).abs().max() and d[2] < 1e-8
+
+
+def test_newton_step_is_limited_and_method_is_checked():
+    from pixelai.free_energy import laplace_newton_step
+
+    jac = torch.tensor([[[1e-4], [0.0]]], dtype=torch.float64)
+    step = laplace_newton_step(jac, torch.tensor([[1.0, 0.0]], dtype=torch.float64), max_step=0.05)
+    assert step.item() == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="method"):
+        perceive(LinearModel(), torch.full((1, 1, 3, 4), 0.5, dtype=torch.float64),
+                 torch.zeros(1, 2, dtype=torch.float64), params(), 1, method="adam")
