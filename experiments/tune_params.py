@@ -40,10 +40,11 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1, help="seed of the tuning set (default: %(default)s)")
     ap.add_argument("--steps", type=int, default=None, help="steps per trial (default: 1500 perception, 600 action)")
     ap.add_argument("--method", nargs="+", default=["gradient"], choices=["gradient", "newton"],
-                    help="perception update(s) to try (default: gradient)")
+                    help="update(s) to try (default: gradient)")
     ap.add_argument("--sigma-v", nargs="+", type=float, required=True, help="Sigma_v values to try")
     ap.add_argument("--beta", nargs="+", type=float, default=[None], help="attractor gains to try (action)")
     ap.add_argument("--damping", nargs="+", type=float, default=[None], help="action damping values to try (1/s)")
+    ap.add_argument("--k", nargs="+", type=float, default=[None], help="belief gains K to try")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -53,28 +54,30 @@ def main(argv=None):
     target, starts = ts.trials(args.level)
     truth, images = ts.cores[target], ts.core_images[target]
     model = load_forward_model(args.model).eval()
-    base = benchmark_params(args.model, args.task, args.level)
+    base = {m: benchmark_params(args.model, args.task, args.level, m) for m in ("gradient", "newton")}
     rows = []
     world = None
     if args.task == "action":
         from renderers.nao_world import NaoWorld
 
         world = NaoWorld(noise_std=ts.config.noise_std, seed=args.seed + 1)
-    grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping)
-    for method, sigma_v, beta, damping in grid:
+    grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k)
+    for method, sigma_v, beta, damping, k in grid:
         change = {"sigma_v": sigma_v}
+        if k is not None:
+            change["k"] = k
         if beta is not None:
             change["beta"] = beta
         if damping is not None:
             change["action_damping"] = damping
-        params = replace(base, **change)
+        params = replace(base[method], **change)
         t0 = time.perf_counter()
         if args.task == "perception":
             r = run_perception(model, images, starts, truth, params, args.steps or 1500, method=method)
             s = summarise_perception(r["mu"], truth, r["steps"], r["failed"])
             score = f"MAE {s['mean_mae_deg']:.3f} deg, within 1 deg {s['within_1deg']:.0%}"
         else:
-            r = run_action(model, world, images, truth, starts, params, args.steps or 600)
+            r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method)
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0

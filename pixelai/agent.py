@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from .free_energy import (action_derivative, adapt_sigma_v, attractor_term, belief_derivative, clip_action,
-                          euler_step, gate_command, mean_squared, perception_term, predict_with_graph,
+                          euler_step, gate_command, jacobian_forward, mean_squared, metric_solve,
+                          perception_term, predict_with_graph,
                           prediction_error, to_normalized)
 from .inference_params import InferenceParams
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
@@ -50,14 +51,21 @@ class ActiveInferenceAgent:
     model: a ForwardModel; params: InferenceParams (e.g. InferenceParams.paper("action", level)).
     gradient_space: overrides params.gradient_space; clamp_to_limits: clamp mu to the joint
     limits after each step (see pixelai.perception).
+    method: "gradient" (the paper) or "newton" (an extension): both terms are premultiplied by
+    the inverse Laplace precision (free_energy.metric_solve), so they are displacements in
+    radians and every joint direction moves at the same rate; Sigma_v then sets the stiffness
+    (s^2) of the spring between q and mu and beta the rate (1/s) of the attractor.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
 
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
-                 clamp_to_limits: bool = True):
+                 clamp_to_limits: bool = True, method: str = "gradient"):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
+        if method not in ("gradient", "newton"):
+            raise ValueError(f"Expected method 'gradient' or 'newton'; got {method!r}")
+        self.method = method
         self.model = model
         self.params = params
         self.gradient_space = params.gradient_space if gradient_space is None else gradient_space
@@ -109,7 +117,11 @@ class ActiveInferenceAgent:
         if rows is None or rows.numel() > 0:
             mu, a, x, goal = live(self.mu), live(self.a), live(x_all), live(self.goal)
             with eval_mode(self.model):
-                leaf, g = predict_with_graph(self.model, mu)
+                if self.method == "newton":
+                    g, jac = jacobian_forward(self.model, mu)
+                    g = g.reshape(x.shape)
+                else:
+                    leaf, g = predict_with_graph(self.model, mu)
                 if t == 0:
                     check_prediction(g, x, name="observation")
                 e_v = prediction_error(x, g)
@@ -117,8 +129,12 @@ class ActiveInferenceAgent:
                 sigma, adapted = adapt_sigma_v(live(self.sigma_v), live(self.adapted), err, p.gamma,
                                                p.error_threshold)
                 with_attractor = goal is not None and p.beta > 0
-                term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor)
-                attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu) if with_attractor else None
+                if self.method == "newton":
+                    term = metric_solve(jac, e_v) / sigma[:, None]
+                    attr = p.beta * metric_solve(jac, goal - g) / p.sigma_mu if with_attractor else None
+                else:
+                    term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor)
+                    attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu) if with_attractor else None
             if self._scale is not None:
                 term = to_normalized(term, self._scale)
                 attr = None if attr is None else to_normalized(attr, self._scale)

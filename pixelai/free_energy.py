@@ -128,34 +128,55 @@ def adapt_sigma_v(sigma_v: torch.Tensor, adapted: torch.Tensor, error: torch.Ten
     return torch.where(crossing, sigma_v * gamma, sigma_v), adapted | crossing
 
 
-def jacobian_forward(model, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """g(mu) (B, P) and dg/dmu (B, P, n) by forward-mode AD: one pass of the model on n*B rows."""
+def jacobian_forward(model, mu: torch.Tensor, *, fd_step: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """g(mu) (B, P) and dg/dmu (B, P, n) in one batched pass of the model on n*B rows.
+
+    Forward-mode AD; a model that does not support it (e.g. a custom autograd.Function without
+    jvp) gets central finite differences with step fd_step (rad) instead, on 2n*B rows.
+    """
     import torch.autograd.forward_ad as fwAD
 
     b, n = mu.shape
     basis = torch.eye(n, dtype=mu.dtype, device=mu.device)
     primal = mu.detach().repeat_interleave(n, dim=0)  # rows: trial 0 joint 0..n-1, trial 1 ...
     tangent = basis.repeat(b, 1)
-    with fwAD.dual_level():
-        out = model(fwAD.make_dual(primal, tangent))
-        g, dg = fwAD.unpack_dual(out)
-    g = g.reshape(b, n, -1)[:, 0]
-    return g.detach(), dg.reshape(b, n, -1).transpose(1, 2).detach()
+    try:
+        with fwAD.dual_level():
+            out = model(fwAD.make_dual(primal, tangent))
+            g, dg = fwAD.unpack_dual(out)
+        g = g.reshape(b, n, -1)[:, 0]
+        return g.detach(), dg.reshape(b, n, -1).transpose(1, 2).detach()
+    except NotImplementedError:
+        with torch.no_grad():
+            g = model(mu.detach()).flatten(1)
+            both = model(torch.cat([primal + fd_step * tangent, primal - fd_step * tangent])).reshape(2, b, n, -1)
+        return g, ((both[0] - both[1]) / (2 * fd_step)).transpose(1, 2)
 
 
-def laplace_newton_step(jac: torch.Tensor, e_v: torch.Tensor, *, damping: float = 1e-3,
+def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3) -> torch.Tensor:
+    """(J^T J + damping diag(J^T J) + eps)^-1 J^T r (B, n) rad, for J (B, P, n), r (B, ...) with P values.
+
+    damping: a float or a (B,) tensor (Levenberg-Marquardt).
+
+    Under the Laplace approximation J^T Sigma_v^-1 J is the precision of q(z); its inverse turns
+    a gradient J^T r into a displacement in radians, the same in every direction.
+    """
+    h = jac.transpose(1, 2) @ jac
+    grad = (jac.transpose(1, 2) @ residual.flatten(1).unsqueeze(2)).squeeze(2)
+    diag = torch.diagonal(h, dim1=1, dim2=2)
+    eps = 1e-9 * diag.amax(dim=1, keepdim=True).clamp_min(1e-12)
+    lam = damping[:, None] if isinstance(damping, torch.Tensor) else damping
+    return torch.linalg.solve(h + torch.diag_embed(lam * diag + eps), grad)
+
+
+def laplace_newton_step(jac: torch.Tensor, e_v: torch.Tensor, *, damping=1e-3,
                         max_step: float = 0.05) -> torch.Tensor:
     """A Gauss-Newton (Levenberg-Marquardt) step on F_g (B, n) rad, an extension of Alg. 1.
 
-    Under the Laplace approximation the precision of q(z) is J^T Sigma_v^-1 J (J = dg/dmu,
-    (B, P, n)); stepping by its inverse times the perception term, (J^T J + damping
-    diag(J^T J) + eps)^-1 J^T e_v, makes every direction converge at the same rate, where the
-    plain gradient is slowed by the spread of J^T J's eigenvalues (about 1000 for the NAO arm).
-    Sigma_v cancels. Each joint's step is limited to +-max_step (rad, a trust region).
+    metric_solve(J, e_v): every direction converges at the same rate, where the plain gradient
+    is slowed by the spread of J^T J's eigenvalues (about 1000 for the NAO arm). Sigma_v
+    cancels. Each joint's step is limited to +-max_step (rad, a trust region). `perceive`
+    adapts the damping per trial: a step that does not lower the error is refused and the
+    damping raised x10, an accepted one lowers it /3.
     """
-    h = jac.transpose(1, 2) @ jac
-    grad = (jac.transpose(1, 2) @ e_v.flatten(1).unsqueeze(2)).squeeze(2)
-    diag = torch.diagonal(h, dim1=1, dim2=2)
-    eps = 1e-9 * diag.amax(dim=1, keepdim=True).clamp_min(1e-12)
-    step = torch.linalg.solve(h + torch.diag_embed(damping * diag + eps), grad)
-    return step.clamp(-max_step, max_step)
+    return metric_solve(jac, e_v, damping=damping).clamp(-max_step, max_step)

@@ -11,7 +11,9 @@ geometric estimate of its remaining travel d_t r_t / (1 - r_t) is below `tol` (r
 d_t = max_j |mu_j(t+1) - mu_j(t)| and r_t = d_t / d_(t-1) < 1 (a trial that stopped moving,
 d_t = 0, counts as converged). For linear convergence this bounds the distance between the
 early-exit belief and the one after all steps; tol = 1e-4 rad (0.006 deg) keeps the benchmark
-MAE within 0.02 deg. Finished trials leave the batch, so later steps cost less.
+MAE within 0.02 deg. With method="newton" a trial also counts as settled when its step is
+below `tol`: the Newton step is the remaining travel itself, up to the noise of the image.
+Finished trials leave the batch, so later steps cost less.
 """
 
 from __future__ import annotations
@@ -218,6 +220,7 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     adapted = torch.zeros(batch, dtype=torch.bool, device=dev)
     streak = torch.zeros(batch, dtype=torch.long, device=dev)
     prev_step = torch.full((batch,), math.nan, dtype=mu0.dtype, device=dev)
+    lm = torch.full((batch,), 1e-3, dtype=mu0.dtype, device=dev)  # Levenberg-Marquardt damping (newton)
 
     with eval_mode(model):
         for t in range(steps):
@@ -235,7 +238,13 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 adapted_at[ids[now_adapted & ~adapted]] = t
                 adapted = now_adapted
             if method == "newton":
-                new_mu = mu + laplace_newton_step(jac, e_v)
+                candidate = mu + laplace_newton_step(jac, e_v, damping=lm)
+                if bounds is not None:
+                    candidate = torch.maximum(torch.minimum(candidate, bounds[1]), bounds[0])
+                with torch.no_grad():
+                    better = mean_squared(prediction_error(x, model(candidate))) < error
+                new_mu = torch.where(better[:, None], candidate, mu)
+                lm = torch.where(better, lm / 3, lm * 10).clamp(1e-6, 1e6)
             else:
                 term = perception_term(g, leaf, e_v, sigma)
                 if scale is not None:
@@ -247,6 +256,8 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
             step_size = (new_mu - mu).abs().amax(dim=1)
             ratio = step_size / prev_step
             settled = (step_size == 0) | ((ratio < 1) & (step_size * ratio < tol * (1 - ratio)))
+            if method == "newton":  # near-isotropic steps: a step below tol leaves less than tol to go
+                settled = settled | (step_size < tol)
             streak = torch.where(settled, streak + 1, torch.zeros_like(streak))
             prev_step = step_size
             mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
@@ -268,6 +279,7 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 keep = ~done
                 ids, mu, x, sigma = ids[keep], mu[keep], x[keep], sigma[keep]
                 adapted, streak, prev_step, error = adapted[keep], streak[keep], prev_step[keep], error[keep]
+                lm = lm[keep]
                 if ids.numel() == 0:
                     break
 

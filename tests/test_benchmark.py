@@ -73,3 +73,49 @@ def test_config_is_validated():
         BenchmarkConfig(tasks=("dance",))
     with pytest.raises(ValueError, match="levels"):
         BenchmarkConfig(levels=(4,))
+
+
+# -- a reduced benchmark: resumable results and the regression thresholds -----------------------
+REDUCED = dict(n_cores=3, tests_per_core=2, seed=0)
+
+
+@pytest.fixture(scope="module")
+def reduced_run(tmp_path_factory):
+    from pixelai.benchmark import run_benchmark
+
+    out = tmp_path_factory.mktemp("bench")
+    cfg = BenchmarkConfig(models=("decoder", "silhouette"), levels=(1, 2), trials=TrialConfig(**REDUCED),
+                          perception_steps=60, action_steps=250, chunk=3)
+    return out, cfg, run_benchmark(out, cfg, show_progress=False)
+
+
+def test_results_directory_is_complete(reduced_run):
+    out, cfg, summary = reduced_run
+    for name in ("config.json", "trials.npz", "trials.csv", "summary.json", "summary.md",
+                 "plots/perception_curves.png", "plots/action_curves.png", "plots/perception_examples.png"):
+        assert (out / name).is_file(), name
+    rows = (out / "trials.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 2 * 2 * 6  # models x tasks x levels x trials
+    prov = json.loads((out / "config.json").read_text())
+    assert prov["seed"] == 0 and "commit" in prov and "machine" in prov
+    assert "paper (Gazebo)" in (out / "summary.md").read_text()
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_interrupted_run_resumes_to_the_same_result(reduced_run):
+    from pixelai.benchmark import run_benchmark
+
+    out, cfg, summary = reduced_run
+    chunk = out / "chunks" / "decoder_perception_L2_001.npz"
+    before = np.load(chunk)["mu"]
+    chunk.unlink()
+    again = run_benchmark(out, cfg, show_progress=False)
+    assert np.array_equal(np.load(chunk)["mu"], before)
+
+    def metrics(s):
+        return {(m, t, lvl): {k: v for k, v in r.items() if k != "seconds"}
+                for m, tasks in s["results"].items() for t, levels in tasks.items() for lvl, r in levels.items()}
+
+    assert metrics(again) == metrics(summary)
+    with pytest.raises(ValueError, match="same configuration"):
+        run_benchmark(out, BenchmarkConfig(models=("decoder",), trials=TrialConfig(**REDUCED)), show_progress=False)

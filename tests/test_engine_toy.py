@@ -354,3 +354,33 @@ def test_newton_step_is_limited_and_method_is_checked():
     with pytest.raises(ValueError, match="method"):
         perceive(LinearModel(), torch.full((1, 1, 3, 4), 0.5, dtype=torch.float64),
                  torch.zeros(1, 2, dtype=torch.float64), params(), 1, method="adam")
+
+
+class _Square(torch.autograd.Function):
+    """x^2 with a backward but no jvp: forward-mode AD is not available."""
+
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        return x * x
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        return 2 * x * grad
+
+
+class NoJvpModel(LinearModel):
+    def predict(self, mu):
+        return _Square.apply(super().predict(mu))
+
+
+def test_jacobian_falls_back_to_central_differences():
+    from pixelai.free_energy import jacobian_forward
+
+    model = NoJvpModel()
+    mu = torch.tensor([[0.1, -0.2]], dtype=torch.float64)
+    g, jac = jacobian_forward(model, mu)
+    ref = torch.autograd.functional.jacobian(lambda m: model(m[None]).flatten(), mu[0])
+    torch.testing.assert_close(g, model(mu).flatten(1))
+    torch.testing.assert_close(jac[0], ref, rtol=1e-6, atol=1e-9)

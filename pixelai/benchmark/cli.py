@@ -27,8 +27,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--tests-per-core", type=int, default=None, help="tests per core and level (default 10; --quick: 2)")
     ap.add_argument("--perception-steps", type=int, default=None, help="perception steps (default 5000; --quick: 400)")
     ap.add_argument("--action-steps", type=int, default=None, help="action steps (default 1500; --quick: 300)")
-    ap.add_argument("--perception-method", choices=["newton", "gradient"], default="newton",
-                    help="perception update: the Laplace-Newton step (default) or the paper's gradient step")
+    ap.add_argument("--method", choices=["newton", "gradient"], default="newton",
+                    help="belief and action updates: the project's Laplace-Newton steps (default) or the "
+                         "paper's gradient steps (Algorithm 1)")
     ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")
@@ -53,7 +54,7 @@ def config_from_args(args):
     return BenchmarkConfig(models=tuple(args.models), tasks=tuple(args.tasks), levels=tuple(args.levels), trials=trials,
                            perception_steps=pick(args.perception_steps, "perception_steps", 5000),
                            action_steps=pick(args.action_steps, "action_steps", 1500),
-                           early_exit=not args.no_early_exit, perception_method=args.perception_method,
+                           early_exit=not args.no_early_exit, method=args.method,
                            chunk=args.chunk, device=args.device)
 
 

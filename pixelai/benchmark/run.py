@@ -38,8 +38,8 @@ TASKS = ("perception", "action")
 class BenchmarkConfig:
     """What to run. Defaults: the paper's full benchmark (50 cores x 10 tests x 3 levels).
 
-    perception_method: "newton" (the project's Laplace-Newton update, tens of steps) or
-    "gradient" (the paper's Algorithm 1, thousands of steps); action always runs Algorithm 1.
+    method: "newton" (the project's Laplace-Newton updates of perception and action, tens to
+    hundreds of steps) or "gradient" (the paper's Algorithm 1, thousands of steps).
     """
 
     models: tuple[str, ...] = ("decoder", "silhouette")
@@ -49,7 +49,7 @@ class BenchmarkConfig:
     perception_steps: int = 5000
     action_steps: int = 1500
     early_exit: bool = True
-    perception_method: str = "newton"
+    method: str = "newton"
     chunk: int = 100
     device: str = "cpu"
 
@@ -59,8 +59,8 @@ class BenchmarkConfig:
             raise ValueError(f"Expected tasks among {TASKS}; got {self.tasks}")
         if not self.levels or set(self.levels) - {1, 2, 3}:
             raise ValueError(f"Expected levels among (1, 2, 3); got {self.levels}")
-        if self.perception_method not in ("gradient", "newton"):
-            raise ValueError(f"Expected perception_method 'gradient' or 'newton'; got {self.perception_method!r}")
+        if self.method not in ("gradient", "newton"):
+            raise ValueError(f"Expected method 'gradient' or 'newton'; got {self.method!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -116,14 +116,14 @@ def _run_chunk(model, name, task, level, cfg, trials, rows, world):
     target, starts = target[rows], starts[rows]
     truth = trials.cores[target]
     images = trials.core_images[target]
-    params = benchmark_params(name, task, level)
+    params = benchmark_params(name, task, level, cfg.method)
     t0 = time.perf_counter()
     if task == "perception":
         res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
-                             method=cfg.perception_method, device=cfg.device)
+                             method=cfg.method, device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
-                         device=cfg.device)
+                         device=cfg.device, method=cfg.method)
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))

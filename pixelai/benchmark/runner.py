@@ -48,7 +48,7 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
 
 def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np.ndarray, params: InferenceParams,
                steps: int, *, early_exit: bool = True, patience: int = 30, min_steps: int = 50, device="cpu",
-               progress=None) -> dict:
+               method: str = "gradient", progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad. Returns q and mu (B, 4) at the end,
@@ -58,7 +58,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     from renderers.nao_world import apply_velocity
 
     batch = len(q0)
-    agent = ActiveInferenceAgent(model, params)
+    agent = ActiveInferenceAgent(model, params, method=method)
     agent.reset(torch.as_tensor(q0, dtype=torch.float32, device=device),
                 goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device))
     q = np.asarray(q0, dtype=np.float64).copy()
