@@ -119,3 +119,24 @@ def test_interrupted_run_resumes_to_the_same_result(reduced_run):
     assert metrics(again) == metrics(summary)
     with pytest.raises(ValueError, match="same configuration"):
         run_benchmark(out, BenchmarkConfig(models=("decoder",), trials=TrialConfig(**REDUCED)), show_progress=False)
+
+
+# Measured on this reduced run (2-core CPU; see the closing note of the benchmark issue):
+# decoder perception mean MAE 1.11 / 1.12 deg (L1 / L2), action success 6/6 and 6/6;
+# silhouette perception 0.83 / 0.83 deg, action success 6/6 and 2/6. Thresholds add a margin.
+PERCEPTION_MAX_MAE = {("decoder", "1"): 2.0, ("decoder", "2"): 2.0, ("silhouette", "1"): 1.5, ("silhouette", "2"): 1.5}
+ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.8, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.15}
+
+
+@pytest.mark.parametrize("key", sorted(PERCEPTION_MAX_MAE))
+def test_regression_perception_mae(reduced_run, key):
+    res = reduced_run[2]["results"][key[0]]["perception"][key[1]]
+    assert res["failed"] == 0
+    assert res["mean_mae_deg"] <= PERCEPTION_MAX_MAE[key], res["mae_deg"]
+
+
+@pytest.mark.parametrize("key", sorted(ACTION_MIN_SUCCESS))
+def test_regression_action_success(reduced_run, key):
+    res = reduced_run[2]["results"][key[0]]["action"][key[1]]
+    assert res["failed"] == 0
+    assert res["success_rate"] >= ACTION_MIN_SUCCESS[key], res["goal_error_deg"]
