@@ -8,6 +8,7 @@ _LAZY = {
     "STANDARD_RESOLUTION": "renderers.nao_world:STANDARD_RESOLUTION",
     "CameraSpec": "renderers.camera:CameraSpec",
     "urdf_path": "renderers.assets:urdf_path",
+    "SilhouetteModel": "renderers.silhouette_model:SilhouetteModel",
 }
 
 __all__ = sorted(_LAZY)

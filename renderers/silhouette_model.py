@@ -1,0 +1,149 @@
+"""The analytic forward model: URDF kinematics + pinhole camera + soft silhouette shader.
+
+    model = SilhouetteModel()               # or pixelai.load_forward_model("silhouette", **options)
+    image = model(mu)                       # mu (B, 4) rad -> (B, 1, 56, 80) in [0, 1], differentiable
+    model.set_sharpness(SharpnessSchedule().at(step))   # optional coarse-to-fine
+
+The parts are passed in, pytorch3d style, and each is usable alone:
+`ArmKinematics` (link poses in the camera frame), `PinholeCamera` (the observation's rays),
+`SoftSilhouetteShader` (coverage and grey levels) and the `ArmGeometry` read from the URDF.
+The default grey levels were measured from the world's own renders (see
+renderers/soft_silhouette.py), so nothing here imports pybullet.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pixelai.forward_model import ForwardModel
+
+from .arm_kinematics import ArmKinematics
+from .camera import CAMERA_LINK
+from .pinhole import PinholeCamera
+from .soft_silhouette import Capsules, Ellipsoids, SoftSilhouetteShader
+from .urdf_geometry import ArmGeometry, read_geometry
+
+
+class SilhouetteModel(ForwardModel):
+    """g(mu) by forward kinematics and a differentiable soft silhouette of the URDF's solids.
+
+    geometry: the solids (default: read from `urdf`).
+    kinematics: an ArmKinematics over (at least) geometry.links with reference=its camera_link
+        (default: built from `urdf`, joints JOINT_NAMES, head at HEAD_POSE).
+    camera: a PinholeCamera (default: the observation grid of NAO's bottom camera).
+    shader: a SoftSilhouetteShader (default: settings calibrated on the world's renders).
+    urdf: path of the URDF for the defaults (default: the project's NAO, renderers.urdf_path()).
+
+    forward(mu): mu (B, n) rad in the order of `joint_names` -> (B, 1, H, W) in [0, 1], in mu's
+    dtype. Buffers are float32 (``.double()`` for float64 throughout; ``.to(device)`` for CUDA).
+    """
+
+    def __init__(self, *, geometry: ArmGeometry | None = None, kinematics: ArmKinematics | None = None,
+                 camera: PinholeCamera | None = None, shader: SoftSilhouetteShader | None = None, urdf=None):
+        super().__init__()
+        geometry = read_geometry(urdf) if geometry is None else geometry
+        if len(geometry) == 0:
+            raise ValueError("Expected geometry with at least one solid; got none")
+        if kinematics is None:
+            kinematics = ArmKinematics(geometry.links, urdf=urdf, reference=CAMERA_LINK)
+        if kinematics.reference != kinematics.camera_link:
+            raise ValueError("Expected kinematics expressed in its camera frame "
+                             f"(reference={kinematics.camera_link!r}); got reference={kinematics.reference!r}")
+        missing = [n for n in geometry.links if n not in kinematics.links]
+        if missing:
+            raise ValueError(f"Expected kinematics over every link with solids; got {missing} missing "
+                             f"from {kinematics.links}")
+        self.geometry = geometry
+        self.kinematics = kinematics
+        self.camera = camera or PinholeCamera()
+        self.shader = shader or SoftSilhouetteShader()
+        self.joint_names = kinematics.joint_names
+        self.image_shape = self.camera.image_shape
+
+        index = {name: i for i, name in enumerate(kinematics.links)}
+        # Capsules and spheres (zero-length capsules) as homogeneous start point and axis vector.
+        rows, links, radii = [], [], []
+        for c in geometry.capsules:
+            p0, p1 = np.array(c.p0), np.array(c.p1)
+            rows.append(np.stack([np.append(p0, 1.0), np.append(p1 - p0, 0.0)], axis=1))
+            links.append(index[c.link])
+            radii.append(c.radius)
+        for s in geometry.spheres:
+            rows.append(np.stack([np.append(s.centre, 1.0), np.zeros(4)], axis=1))
+            links.append(index[s.link])
+            radii.append(s.radius)
+        self.register_buffer("capsule_points", torch.tensor(np.array(rows).reshape(-1, 4, 2)))
+        self.register_buffer("capsule_links", torch.tensor(links, dtype=torch.long))
+        self.register_buffer("capsule_radius", torch.tensor(radii, dtype=torch.float64))
+        # Ellipsoids: link frame -> unit-sphere space is x -> W x - W c, W = diag(1 / axes) R^T.
+        to_unit, offset, axes, links = [], [], [], []
+        for e in geometry.ellipsoids:
+            w = np.diag(1.0 / np.array(e.semi_axes)) @ np.array(e.rotation).T
+            to_unit.append(w)
+            offset.append(w @ np.array(e.centre))
+            axes.append(e.semi_axes)
+            links.append(index[e.link])
+        self.register_buffer("ellipsoid_to_unit", torch.tensor(np.array(to_unit).reshape(-1, 3, 3)))
+        self.register_buffer("ellipsoid_offset", torch.tensor(np.array(offset).reshape(-1, 3)))
+        self.register_buffer("ellipsoid_axes", torch.tensor(np.array(axes).reshape(-1, 3)))
+        self.register_buffer("ellipsoid_links", torch.tensor(links, dtype=torch.long))
+        self.float()
+
+    def set_sharpness(self, sharpness: float) -> None:
+        """Change the shader's sharpness (coarse to fine: see SharpnessSchedule)."""
+        self.shader.set_sharpness(sharpness)
+
+    def primitives(self, links: torch.Tensor) -> tuple[Capsules, Ellipsoids]:
+        """The solids in the camera frame, from link poses (B, L, 4, 4) in the camera frame."""
+        dtype = links.dtype
+        start, axis, to_unit, eye = _PlaceSolids.apply(links, self)
+        return (Capsules(start, axis, self.capsule_radius.to(dtype)),
+                Ellipsoids(to_unit, eye, self.ellipsoid_axes.to(dtype)))
+
+    def _render(self, mu: torch.Tensor, *, coverage: bool) -> torch.Tensor:
+        capsules, ellipsoids = self.primitives(self.kinematics(mu).links)
+        shade = self.shader.coverage if coverage else self.shader
+        image = shade(capsules, ellipsoids, self.camera.rays, pixel_angle=self.camera.pixel_angle,
+                      near=self.camera.near)
+        return image[:, None]
+
+    def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        return self._render(mu, coverage=False)
+
+    def coverage(self, mu: torch.Tensor) -> torch.Tensor:
+        """The arm's soft coverage (B, 1, H, W) in [0, 1] (threshold 0.5 for a silhouette)."""
+        return self._render(self.check_mu(mu), coverage=True)
+
+
+class _PlaceSolids(torch.autograd.Function):
+    """Capsules (start, axis) and ellipsoids (to_unit, eye) in the camera frame from the link
+    poses (B, L, 4, 4), with the backward pass written out (a few small products)."""
+
+    @staticmethod
+    def forward(ctx, links, model: SilhouetteModel):
+        dtype = links.dtype
+        top = links[:, :, :3]  # (B, L, 3, 4)
+        points = model.capsule_points.to(dtype)
+        pts = top.index_select(1, model.capsule_links) @ points  # (B, K, 3, 2)
+        pose = top.index_select(1, model.ellipsoid_links)  # (B, E, 3, 4)
+        w = model.ellipsoid_to_unit.to(dtype)
+        to_unit = w @ pose[..., :3].transpose(-1, -2)
+        origin = pose[..., 3:]
+        eye = -(to_unit @ origin)[..., 0] - model.ellipsoid_offset.to(dtype)
+        ctx.save_for_backward(points, w, to_unit, origin)
+        ctx.model, ctx.shape = model, links.shape
+        return pts[..., 0], pts[..., 1], to_unit, eye
+
+    @staticmethod
+    def backward(ctx, g_start, g_axis, g_to_unit, g_eye):
+        points, w, to_unit, origin = ctx.saved_tensors
+        model = ctx.model
+        grad = g_start.new_zeros(ctx.shape)
+        top = grad[:, :, :3]
+        top.index_add_(1, model.capsule_links, torch.stack([g_start, g_axis], dim=-1) @ points.transpose(-1, -2))
+        # eye = -to_unit o - offset, to_unit = W R^T.
+        g_m = g_to_unit - g_eye[..., None] @ origin.transpose(-1, -2)
+        g_o = -(to_unit.transpose(-1, -2) @ g_eye[..., None])
+        top.index_add_(1, model.ellipsoid_links, torch.cat([g_m.transpose(-1, -2) @ w, g_o], dim=-1))
+        return grad, None
