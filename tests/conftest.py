@@ -2,6 +2,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+
+# Small-batch tests run on one thread: on a 2-core machine shared with another job, torch's
+# second thread makes them many times slower, and no result depends on it.
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"

@@ -66,9 +66,8 @@ class BenchmarkConfig:
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
 
     def to_json(self) -> dict:
-        d = asdict(self)
-        d["models"], d["tasks"], d["levels"] = list(self.models), list(self.tasks), list(self.levels)
-        return d
+        """The configuration as plain JSON values (tuples become lists), comparable with a saved one."""
+        return json.loads(json.dumps(asdict(self)))
 
 
 def _atomic_npz(path: Path, **arrays) -> None:
