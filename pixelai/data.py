@@ -12,16 +12,15 @@ the frame (facts.md: 4 %, the benchmark's filter for cores). Needs pybullet (ren
 from __future__ import annotations
 
 import json
-import os
 import platform
 import subprocess
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from .atomic_io import atomic_path
 from .constants import JOINT_LIMITS, JOINT_NAMES
 
 METHODS = ("uniform", "operator", "gaussian")
@@ -70,16 +69,21 @@ def _keep(world, q, cfg) -> np.ndarray | None:
     return obs[0] if world.arm_coverage() > cfg.min_coverage else None
 
 
-def sample_uniform(world, n, rng, cfg, progress=None):
+def _collect(world, n, draw, cfg, progress=None):
+    """n (angles, observation) pairs from draw() -> q, kept by the coverage filter."""
     angles, images = [], []
     while len(angles) < n:
-        q = rng.uniform(_LOWER, _UPPER)
+        q = draw()
         obs = _keep(world, q, cfg)
         if obs is not None:
             angles.append(q)
             images.append(obs)
             progress and progress.update()
     return np.array(angles), np.array(images)
+
+
+def sample_uniform(world, n, rng, cfg, progress=None):
+    return _collect(world, n, lambda: rng.uniform(_LOWER, _UPPER), cfg, progress)
 
 
 def _centred_waypoint(world, rng, cfg, mean, cov):
@@ -122,17 +126,13 @@ def fit_gaussian(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_gaussian(world, n, rng, cfg, mean, cov, progress=None):
-    angles, images = [], []
-    while len(angles) < n:
-        q = rng.multivariate_normal(mean, cov)
-        if np.any(q < _LOWER) or np.any(q > _UPPER):
-            continue
-        obs = _keep(world, q, cfg)
-        if obs is not None:
-            angles.append(q)
-            images.append(obs)
-            progress and progress.update()
-    return np.array(angles), np.array(images)
+    def draw():
+        while True:  # samples outside the joint limits are redrawn
+            q = rng.multivariate_normal(mean, cov)
+            if np.all(q >= _LOWER) and np.all(q <= _UPPER):
+                return q
+
+    return _collect(world, n, draw, cfg, progress)
 
 
 def git_commit() -> str:
@@ -174,17 +174,9 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
 def save_dataset(data: dict, path) -> Path:
     """One compressed .npz (angles, images, method, provenance JSON), written atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez_compressed(tmp, angles=data["angles"], images=data["images"], method=data["method"],
                             provenance=np.array(json.dumps(data["provenance"])))
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .atomic_io import atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_dataset
 
@@ -135,7 +136,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                            "best": best, "best_step": best_step, "elapsed": elapsed, "config": asdict(cfg),
                            "dataset": str(dataset_path), "history": json.dumps(history), "order": order,
                            "pos": pos}, last)
-        (out / "history.json").write_text(json.dumps(history))
+        atomic_text(out / "history.json", json.dumps(history))
         _plot_curve(history, out / "loss_curve.png")
 
     model.train()
@@ -180,5 +181,5 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     elapsed = time.perf_counter() - t_start
     summary = {"best_test_mse": best, "best_step": best_step, "steps": step, "seconds": elapsed,
                "stop_reason": stop_reason, "device": str(device), "threads": torch.get_num_threads()}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -11,7 +11,8 @@ import numpy as np
 
 from ..constants import JOINT_NAMES
 from .metrics import PAPER_TABLE2, SUCCESS_DEG, abs_error_deg, curve_stats
-from .run import BenchmarkConfig, atomic_text, load_results, summarise
+from ..atomic_io import atomic_text
+from .run import BenchmarkConfig, load_results, summarise
 
 SHORT = ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll")
 

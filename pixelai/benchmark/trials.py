@@ -9,13 +9,12 @@ A trial set is generated once per seed and saved, so every model sees the same t
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic_io import atomic_path
 from ..constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
 
 LEVELS = (1, 2, 3)
@@ -62,18 +61,10 @@ class TrialSet:
 
     def save(self, path) -> Path:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-        os.close(fd)
-        try:
+        with atomic_path(path, suffix=".tmp.npz") as tmp:
             np.savez_compressed(tmp, cores=self.cores, core_images=self.core_images, start_core=self.start_core,
                                 config=np.array(json.dumps(asdict(self.config))),
                                 **{f"starts_{k}": v for k, v in self.starts.items()})
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
         return path
 
     @classmethod
