@@ -105,8 +105,8 @@ def test_bad_construction_and_inputs():
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
 
 
-SHIPPED_MAX_TEST_MSE = 0.0018
-"""The shipped checkpoint's held-out MSE bound: it recorded 0.00178 after 4700 steps. The
+SHIPPED_MAX_TEST_MSE = 0.0017
+"""The shipped checkpoint's held-out MSE bound: it recorded 0.00165 after 6300 steps. The
 project's target is the authors' 0.0015; training resumes from training/decoder_sim (README)."""
 
 
