@@ -12,7 +12,7 @@ import numpy as np
 from ..constants import JOINT_NAMES
 from .metrics import PAPER_TABLE2, SUCCESS_DEG, abs_error_deg, curve_stats
 from ..atomic_io import atomic_text
-from .run import BenchmarkConfig, load_results, summarise
+from .run import BenchmarkConfig, iter_results, load_results, summarise
 
 SHORT = ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll")
 
@@ -24,21 +24,16 @@ def _csv(out: Path, cfg: BenchmarkConfig) -> None:
                 *[f"true_{j}" for j in JOINT_NAMES], *[f"mu_{j}" for j in JOINT_NAMES],
                 *[f"q_{j}" for j in JOINT_NAMES], *[f"abs_err_deg_{j}" for j in JOINT_NAMES],
                 "steps", "failed", "success"])
-    for name in cfg.models:
-        for task in cfg.tasks:
-            for level in cfg.levels:
-                r = load_results(out, name, task, level)
-                if r is None:
-                    continue
-                final = r["mu"] if task == "perception" else r["q"]
-                err = abs_error_deg(final, r["truth"])
-                q = r.get("q", np.full_like(r["mu"], np.nan))
-                for i in range(len(r["rows"])):
-                    success = "" if task == "perception" else int(bool(np.all(err[i] < SUCCESS_DEG)) and not r["failed"][i])
-                    w.writerow([name, task, level, int(r["rows"][i]), int(r["target"][i]),
-                                *np.round(r["start"][i], 6), *np.round(r["truth"][i], 6), *np.round(r["mu"][i], 6),
-                                *np.round(q[i], 6), *np.round(err[i], 4), int(r["steps"][i]), int(r["failed"][i]),
-                                success])
+    for name, task, level, r in iter_results(out, cfg):
+        final = r["mu"] if task == "perception" else r["q"]
+        err = abs_error_deg(final, r["truth"])
+        q = r.get("q", np.full_like(r["mu"], np.nan))
+        for i in range(len(r["rows"])):
+            success = "" if task == "perception" else int(bool(np.all(err[i] < SUCCESS_DEG)) and not r["failed"][i])
+            w.writerow([name, task, level, int(r["rows"][i]), int(r["target"][i]),
+                        *np.round(r["start"][i], 6), *np.round(r["truth"][i], 6), *np.round(r["mu"][i], 6),
+                        *np.round(q[i], 6), *np.round(err[i], 4), int(r["steps"][i]), int(r["failed"][i]),
+                        success])
     atomic_text(out / "trials.csv", buf.getvalue())
 
 

@@ -162,20 +162,25 @@ def load_results(out: Path, name: str, task: str, level: int) -> dict | None:
     return merged
 
 
-def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
-    summary = {"provenance": json.loads((out / "config.json").read_text()), "results": {}}
+def iter_results(out: Path, cfg: BenchmarkConfig):
+    """(model, task, level, results) for every combination of cfg that has finished chunks."""
     for name in cfg.models:
         for task in cfg.tasks:
             for level in cfg.levels:
                 r = load_results(out, name, task, level)
-                if r is None:
-                    continue
-                if task == "perception":
-                    s = summarise_perception(r["mu"], r["truth"], r["steps"], r["failed"])
-                else:
-                    s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
-                s["seconds"] = float(np.sum(r["seconds"]))
-                s["params"] = json.loads(str(r["params"][0]))
-                summary["results"].setdefault(name, {}).setdefault(task, {})[str(level)] = s
+                if r is not None:
+                    yield name, task, level, r
+
+
+def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
+    summary = {"provenance": json.loads((out / "config.json").read_text()), "results": {}}
+    for name, task, level, r in iter_results(out, cfg):
+        if task == "perception":
+            s = summarise_perception(r["mu"], r["truth"], r["steps"], r["failed"])
+        else:
+            s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
+        s["seconds"] = float(np.sum(r["seconds"]))
+        s["params"] = json.loads(str(r["params"][0]))
+        summary["results"].setdefault(name, {}).setdefault(task, {})[str(level)] = s
     return summary
 
