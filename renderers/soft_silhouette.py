@@ -17,7 +17,9 @@ c = sigmoid(-sharpness * sd / (t * pixel_angle)), the distance in pixels at that
 Coverages combine as 1 - prod_k (1 - c_k); intensity = background + (arm - background) * coverage.
 
 The per-pixel work is one torch.autograd.Function with a hand-written backward pass, vectorised
-over (batch, primitive, pixel) and worked through in batch chunks.
+and worked through in batch chunks. Capsules are culled by square tiles of pixels: a capsule is
+skipped on a tile where a bound proves every logit is clamped at -40 (coverage < 1e-17), so the
+result is the same as computing every pixel; an arm covers a quarter of the image or less.
 """
 
 from __future__ import annotations
@@ -44,18 +46,22 @@ class ShaderSettings:
     background, arm: grey levels in [0, 1] of the background and of the arm.
     depth_softness: length (m) of the depth penalty: a closest point dp short of the near
         plane counts as dp^2 / depth_softness further from the primitive.
-    batch_chunk: images computed together (the result does not depend on it).
+    batch_chunk: images computed together (the result does not depend on it; 64 is fastest
+        for large batches on a 2-core CPU, and chunks of 4 or more images are culled).
     recompute: if True, the backward pass recomputes the per-pixel planes chunk by chunk
         instead of keeping them from the forward pass: slower, but memory stays bounded by
-        the chunk (about 1 MB per image is kept otherwise).
+        the chunk (about 0.5 MB per image is kept otherwise).
+    tile_size: side (pixels) of the square tiles capsules are culled by (the result does not
+        depend on it; 8 is fastest at 56x80).
     """
 
     sharpness: float = WORLD_SHARPNESS
     background: float = WORLD_BACKGROUND
     arm: float = WORLD_ARM
     depth_softness: float = 0.001
-    batch_chunk: int = 16
+    batch_chunk: int = 64
     recompute: bool = False
+    tile_size: int = 8
 
     def __post_init__(self):
         if not (math.isfinite(self.sharpness) and self.sharpness > 0):
@@ -66,8 +72,10 @@ class ShaderSettings:
                 raise ValueError(f"Expected {name} grey in [0, 1]; got {value}")
         if not (math.isfinite(self.depth_softness) and self.depth_softness > 0):
             raise ValueError(f"Expected depth_softness > 0 (m); got {self.depth_softness}")
-        if not (isinstance(self.batch_chunk, int) and self.batch_chunk >= 1):
-            raise ValueError(f"Expected batch_chunk an int >= 1; got {self.batch_chunk!r}")
+        for name in ("batch_chunk", "tile_size"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"Expected {name} an int >= 1; got {value!r}")
         if not isinstance(self.recompute, bool):
             raise ValueError(f"Expected recompute a bool; got {self.recompute!r}")
 
@@ -136,8 +144,45 @@ class _Constants(NamedTuple):
     recompute: bool
 
 
+class _Tiles(NamedTuple):
+    """The pixel rays in square tiles of S slots, laid out tile after tile (P' = T * S slots).
+
+    d: (3, P') unit directions in tiled order (a tile cut by the image's edge repeats its first
+    ray in its spare slots); centre: (3, T) unit centre rays; spread: (1, T) the largest chord
+    |d - centre| over a tile's rays; slot: (P,) where each pixel of the image sits in tiled
+    order; size: S.
+    """
+
+    d: torch.Tensor
+    centre: torch.Tensor
+    spread: torch.Tensor
+    slot: torch.Tensor
+    size: int
+
+
+def _make_tiles(rays: torch.Tensor, size: int, dtype: torch.dtype) -> _Tiles:
+    """Rays (H, W, 3) -> their _Tiles of size x size pixels (at most the image), in `dtype`."""
+    h, w = rays.shape[:2]
+    th, tw = min(size, h), min(size, w)
+    d = rays.detach().reshape(-1, 3).double()
+    d = d / d.norm(dim=-1, keepdim=True)
+    pixels, slot = [], torch.empty(h * w, dtype=torch.long)
+    for r in range(0, h, th):
+        for c in range(0, w, tw):
+            rows = torch.arange(r, min(r + th, h))
+            tile = (rows[:, None] * w + torch.arange(c, min(c + tw, w))).reshape(-1)
+            slot[tile] = len(pixels) * th * tw + torch.arange(len(tile))
+            pixels.append(torch.cat([tile, tile[:1].expand(th * tw - len(tile))]))
+    per_tile = d[torch.stack(pixels)].transpose(1, 2)  # (T, 3, S)
+    centre = per_tile.mean(-1)
+    centre = centre / centre.norm(dim=-1, keepdim=True)
+    spread = (per_tile - centre[..., None]).norm(dim=1).amax(-1)
+    return _Tiles(per_tile.transpose(0, 1).reshape(3, -1).to(dtype).contiguous(), centre.T.to(dtype).contiguous(),
+                  spread.to(dtype)[None], slot.to(rays.device), th * tw)
+
+
 class _Inputs(NamedTuple):
-    """Per-image inputs of the kernel (leading dimension n), the constant solids and the rays."""
+    """Per-image inputs of the kernel (leading dimension n) and the constant solids."""
 
     p0: torch.Tensor  # (n, K, 3) capsule starts
     u: torch.Tensor  # (n, K, 3) capsule axes
@@ -145,107 +190,270 @@ class _Inputs(NamedTuple):
     eye: torch.Tensor  # (n, E, 3) camera centre in unit space
     radius: torch.Tensor  # (K,)
     axes2: torch.Tensor  # (E, 3) squared semi-axes
-    d_t: torch.Tensor  # (3, P) unit ray directions
 
     def rows(self, sl: slice) -> "_Inputs":
         return self._replace(p0=self.p0[sl], u=self.u[sl], m=self.m[sl], eye=self.eye[sl])
 
 
-def _planes(x: _Inputs, k: _Constants) -> dict:
-    """Everything per pixel for n images: logits z, depths t and 1 - coverage (n, K + E, P),
-    with the intermediates the backward pass reuses. The first K planes are the capsules."""
-    n, nk, ne = x.p0.shape[0], x.p0.shape[1], x.eye.shape[1]
-    n_pix = x.d_t.shape[1]
-    z = x.p0.new_empty(n, nk + ne, n_pix)  # holds the signed distance sd (m) until the logit
-    t = torch.empty_like(z)
-    f = (x.u * x.p0).sum(-1, keepdim=True)  # (n, K, 1)
-    c = (x.u * x.u).sum(-1, keepdim=True)
-    pp = (x.p0 * x.p0).sum(-1, keepdim=True)
-    eb = torch.cat([x.p0, x.u], dim=1) @ x.d_t
-    e, b = eb[:, :nk], eb[:, nk:]  # d.p0, d.u
-    # Capsules: the line t d against the segment p0 + s u. The optimal s minimises
-    # |p0 + s u|^2 - (e + s b)^2 on [0, 1]; then t = e + s b and the squared distance is
-    # |p0 + s u|^2 - t^2. (The closest points with t < 0 are removed by the depth penalty.)
+def _segment_distance(e, b, f, c, pp, radius) -> dict:
+    """Signed distance sd between lines t d and capsules p0 + s u (s in [0, 1]) of radius r,
+    and the depth t of the line's closest point, from the products e = d.p0, b = d.u
+    (per pixel) and f = u.p0, c = u.u, pp = p0.p0, radius (per capsule, broadcast against e).
+
+    The optimal s minimises |p0 + s u|^2 - (e + s b)^2 on [0, 1]; then t = e + s b and the
+    squared distance is |p0 + s u|^2 - t^2. Returns sd, t and the intermediates of the backward
+    pass. (The closest points with t < 0 are removed by the depth penalty of _logits.)
+    """
     den = torch.addcmul(c, b, b, value=-1).clamp_min_(_EPS_DEN)  # |u x d|^2
     s_raw = torch.addcmul(-f, b, e).div_(den)
     s = s_raw.clamp(0.0, 1.0)
-    tc = torch.addcmul(e, s, b, out=t[:, :nk])
-    d2 = torch.addcmul(pp, s, torch.addcmul(2 * f, s, c)).addcmul_(tc, tc, value=-1)
+    t = torch.addcmul(e, s, b)
+    d2 = torch.addcmul(pp, s, torch.addcmul(2 * f, s, c)).addcmul_(t, t, value=-1)
     dist = d2.clamp_min_(_EPS_SQ).sqrt_()
-    torch.sub(dist, x.radius[:, None], out=z[:, :nk])
-    # Ellipsoids: in unit space the ray is o + t D (D = M d), closest to the centre at
-    # t = -o.D / D.D, in pc = o + t D: unit distance du = |pc|, and metric = |diag(axes) pc|
-    # maps it back to metres (sums of squares, free of cancellation).
-    dd = x.m @ x.d_t  # (n, E, 3, P)
-    o = x.eye[..., None]
-    h = (dd * dd).sum(2)
-    te = torch.div((o * dd).sum(2), h, out=t[:, nk:]).neg_()
-    pc = torch.addcmul(o, te[:, :, None], dd)
-    pc2 = pc * pc
-    du = pc2.sum(2).clamp_min_(_EPS_SQ).sqrt_()
-    metric = (pc2 * x.axes2[..., None]).sum(2).clamp_min_(_EPS_SQ).sqrt_()
-    torch.sub(metric, metric / du, out=z[:, nk:])
-    # Depth: a closest point short of the near plane by dp counts as dp^2 / softness further
-    # away, which removes primitives behind the camera smoothly (C1 in t).
-    t_safe = t.clamp_min(k.near)
-    dp = t_safe - t
-    z.addcmul_(dp, dp, value=1.0 / k.softness)
-    # Coverage: sigmoid of the distance in pixels at the closest point's depth. Logits beyond
-    # +-_MAX_LOGIT change nothing (sigmoid' < 1e-17) but would take the sigmoid's slow path.
-    z.mul_(-k.slope).div_(t_safe).clamp_(-_MAX_LOGIT, _MAX_LOGIT)
-    s1 = torch.sigmoid(z)
-    keep = torch.rsub(s1, 1.0).clamp_min_(torch.finfo(s1.dtype).eps)  # 1 - c_k, > 0 for the product rule
-    return dict(e=e, b=b, den=den, s_raw=s_raw, s=s, dist=dist, dd=dd, h=h, pc=pc, du=du, metric=metric,
-                t=t, t_safe=t_safe, dp=dp, z=z, s1=s1, keep=keep, keep_all=keep.prod(1))
+    return dict(sd=dist - radius, t=t, e=e, b=b, den=den, s_raw=s_raw, s=s, dist=dist)
 
 
-def _image(keep_all: torch.Tensor, k: _Constants) -> torch.Tensor:
-    return (1 - keep_all).mul_(k.arm - k.background).add_(k.background)
-
-
-def _chunk_backward(grad_image: torch.Tensor, x: _Inputs, k: _Constants, q: dict):
-    """Gradients of the loss with respect to p0, u, m and eye of n images, given their planes
-    q from _planes."""
-    nk = x.p0.shape[1]
-    kappa = k.slope
-    # Product rule through 1 - prod_k (1 - c_k), then the sigmoid: g_zt = d loss / d z / t_safe.
-    g_keep = (grad_image * (k.arm - k.background)).mul_(q["keep_all"])[:, None] / q["keep"]
-    t, t_safe, z = q["t"], q["t_safe"], q["z"]
-    g_zt = g_keep.mul_(q["s1"]).mul_(q["keep"]).div_(t_safe)
-    # z = -kappa (sd + dp^2 / softness) / t_safe: d z / d sd = -kappa / t_safe and
-    # d z / d t = -z / t_safe [t > near] + 2 kappa dp / (softness t_safe).
-    beyond = torch.gt(t, k.near, out=torch.empty_like(t))
-    g_t = (g_zt * z).mul_(beyond).neg_().addcmul_(g_zt, q["dp"], value=2 * kappa / k.softness)
-    # Capsules, with g2 = d loss / d d2 = -kappa / 2 * h2. By the envelope theorem d2 does not
-    # change with s at the optimum (or s is clamped), so only t = e + s b carries d s, and
-    # s = (b e - f) / den where it is not clamped.
-    s, e, b = q["s"], q["e"], q["b"]
-    tc, g_tc = t[:, :nk], g_t[:, :nk]
-    h2 = g_zt[:, :nk] / q["dist"]
+def _segment_distance_backward(g_sd, g_t, q: dict):
+    """d loss / d (e, b) per pixel and d loss / d (f, c, pp) per pixel (to be summed), given
+    d loss / d sd and d loss / d t. By the envelope theorem d2 does not change with s at the
+    optimum (or s is clamped), so only t = e + s b carries d s, and s = (b e - f) / den where
+    it is not clamped."""
+    s, e, b, t = q["s"], q["e"], q["b"], q["t"]
+    g_d2 = g_sd / (2 * q["dist"])
     active = torch.eq(s, q["s_raw"], out=torch.empty_like(s))  # 0 < s < 1
-    a = (g_tc * b).mul_(active).div_(q["den"])
-    base = torch.addcmul(g_tc, tc, h2, value=kappa)  # d loss / d e with s fixed
+    a = (g_t * b).mul_(active).div_(q["den"])
+    base = torch.addcmul(g_t, t, g_d2, value=-2)  # d loss / d e with s fixed
     g_e = torch.addcmul(base, a, b)
     g_b = base.mul_(s).addcmul_(a, torch.addcmul(e, b, s, value=2))
-    g_f = -torch.addcmul(a, s, h2, value=kappa).sum(-1, keepdim=True)  # d loss / d (u.p0), (n, K, 1)
-    g_c = -torch.addcmul(a, s, h2, value=kappa / 2).mul_(s).sum(-1, keepdim=True)  # ... / d (u.u)
-    g_pp = h2.sum(-1, keepdim=True).mul_(-kappa / 2)  # ... / d (p0.p0)
-    d = x.d_t.T
-    grad_p0 = torch.addcmul(g_e @ d, g_f, x.u).addcmul_(g_pp, x.p0, value=2)
-    grad_u = torch.addcmul(g_b @ d, g_f, x.p0).addcmul_(g_c, x.u, value=2)
-    # Ellipsoids: sd = metric (1 - 1 / du) with du^2 = |pc|^2, metric^2 = |diag(axes) pc|^2,
-    # pc = o + t D, t = -o.D / h, h = D.D, D = M d; and d loss / d sd = -kappa g_zt.
-    te, du, metric, pc, dd, h = t[:, nk:], q["du"], q["metric"], q["pc"], q["dd"], q["h"]
-    g_se = g_zt[:, nk:] * -kappa
+    g_f = torch.addcmul(-a, s, g_d2, value=2)
+    g_c = torch.addcmul(-a, s, g_d2).mul_(s)
+    return g_e, g_b, g_f, g_c, g_d2
+
+
+def _logits(sd: torch.Tensor, t: torch.Tensor, k: _Constants) -> dict:
+    """Coverage logits z from signed distances sd (m) and depths t (m) of the closest points.
+
+    A closest point short of the near plane by dp counts as dp^2 / softness further away, which
+    removes primitives behind the camera smoothly (C1 in t); then z is minus the distance in
+    pixels at the closest point's depth, times the sharpness. Logits beyond +-_MAX_LOGIT change
+    nothing (sigmoid' < 1e-17) but would take the sigmoid's slow path.
+    """
+    t_safe = t.clamp_min(k.near)
+    dp = t_safe - t
+    z = sd.addcmul(dp, dp, value=1.0 / k.softness).mul_(-k.slope).div_(t_safe).clamp_(-_MAX_LOGIT, _MAX_LOGIT)
+    return dict(z=z, t=t, t_safe=t_safe, dp=dp)
+
+
+def _logits_backward(g_z: torch.Tensor, q: dict, k: _Constants):
+    """d loss / d sd and d loss / d t from d loss / d z: z = -kappa (sd + dp^2 / softness) / t_safe,
+    so d z / d sd = -kappa / t_safe and d z / d t = -z / t_safe [t > near] + 2 kappa dp / (softness t_safe)."""
+    g_zt = g_z / q["t_safe"]
+    beyond = torch.gt(q["t"], k.near, out=torch.empty_like(g_zt))
+    g_t = (g_zt * q["z"]).mul_(beyond).neg_().addcmul_(g_zt, q["dp"], value=2 * k.slope / k.softness)
+    return g_zt.mul_(-k.slope), g_t
+
+
+_CULL_FROM = 4  # images per chunk from which culling pays for its bookkeeping
+
+
+def _culled(bound: torch.Tensor, depth: torch.Tensor, k: _Constants) -> torch.Tensor:
+    """Where a lower bound `bound` (n, J, T) of the signed distance (m) and an upper bound
+    `depth` (n, J, T or 1) of the depth (m) of every ray of a tile prove its logits clamped
+    at -_MAX_LOGIT, so the primitive need not be computed there."""
+    return bound >= depth.clamp_min(k.near) * (_MAX_LOGIT / k.slope)
+
+
+class _Selection:
+    """The (image, primitive, tile) triples of n images, J primitives and T tiles of S slots
+    that are computed, as rows.
+
+    With culling (`culled` (n, J, T) given): one row of S slots per kept triple. Without: one row
+    of T * S slots per (image, primitive), so the rows are views of the dense (n, J, P') planes.
+    """
+
+    def __init__(self, n: int, j: int, tiles: _Tiles, culled: torch.Tensor | None = None):
+        self.n, self.j, self.t, self.s = n, j, tiles.centre.shape[1], tiles.size
+        self.index = None if culled is None else (~culled).nonzero(as_tuple=True)
+        if self.index is not None:
+            image, primitive, tile = self.index
+            self.row = image * j + primitive  # per (image, primitive)
+            self.block = self.row * self.t + tile  # in (n * J * T, S)
+            self.slots = image * self.t + tile  # in (n * T, S)
+
+    def dense(self, v: torch.Tensor) -> torch.Tensor:
+        """(n, J, P') -> (rows, slots)."""
+        if self.index is None:
+            return v.reshape(self.n * self.j, self.t * self.s)
+        return v.reshape(-1, self.s)[self.block]
+
+    def dense3(self, v: torch.Tensor) -> torch.Tensor:
+        """(n, J, 3, P') -> (rows, 3, slots)."""
+        if self.index is None:
+            return v.reshape(self.n * self.j, 3, self.t * self.s)
+        return v.reshape(-1, 3, self.t, self.s)[self.row, :, self.index[2]]
+
+    def per_pair(self, v: torch.Tensor) -> torch.Tensor:
+        """(n * J, ...) per (image, primitive) -> (rows, ...)."""
+        return v if self.index is None else v[self.row]
+
+    def per_primitive(self, v: torch.Tensor) -> torch.Tensor:
+        """(J, ...) -> (rows, ...)."""
+        if self.index is None:
+            return v[None].expand(self.n, *v.shape).reshape(self.n * self.j, *v.shape[1:])
+        return v[self.index[1]]
+
+    def per_slot(self, v: torch.Tensor) -> torch.Tensor:
+        """(n, P') per image -> (rows, slots)."""
+        if self.index is None:
+            return v[:, None].expand(self.n, self.j, -1).reshape(self.n * self.j, self.t * self.s)
+        return v.view(-1, self.s)[self.slots]
+
+    def add_per_slot(self, out: torch.Tensor, values: torch.Tensor) -> None:
+        """out (n, P') += the rows' values summed over primitives."""
+        if self.index is None:
+            out.add_(values.view(self.n, self.j, self.t * self.s).sum(1))
+        else:
+            out.view(-1, self.s).index_add_(0, self.slots, values)
+
+    def to_dense(self, values: torch.Tensor) -> torch.Tensor:
+        """(rows, slots) or (rows, 3, slots) -> (n, J, P') or (n, J, 3, P'), zero where culled."""
+        if self.index is None:
+            return values.view(self.n, self.j, *values.shape[1:-1], self.t * self.s)
+        if values.ndim == 2:
+            dense = values.new_zeros(self.n * self.j * self.t, self.s)
+            dense[self.block] = values
+        else:
+            dense = values.new_zeros(self.n * self.j, 3, self.t, self.s)
+            dense[self.row, :, self.index[2]] = values
+        return dense.view(self.n, self.j, *values.shape[1:-1], self.t * self.s)
+
+    def sum_per_pair(self, values: torch.Tensor) -> torch.Tensor:
+        """(rows, ...) -> (n * J, ...) summed over each pair's rows."""
+        if self.index is None:
+            return values
+        return values.new_zeros(self.n * self.j, *values.shape[1:]).index_add_(0, self.row, values)
+
+
+def _capsule_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dict:
+    """Logits of the capsules on their rows, with what the backward pass reuses.
+
+    Culling: a ray d within chord delta of the tile's centre ray passes at least sd_c - R delta
+    from a capsule (sd_c: the centre ray's distance, R: the capsule's farthest point from the
+    camera), and its closest point lies at a depth of at most R.
+    """
+    n, nk = x.p0.shape[:2]
+    f = (x.u * x.p0).sum(-1, keepdim=True)  # (n, K, 1)
+    c = (x.u * x.u).sum(-1, keepdim=True)
+    pp = (x.p0 * x.p0).sum(-1, keepdim=True)
+    radius = x.radius[:, None]
+    culled = None
+    if cull:
+        eb = torch.cat([x.p0, x.u], dim=1) @ tiles.centre  # (n, 2K, T)
+        sd_c = _segment_distance(eb[:, :nk], eb[:, nk:], f, c, pp, radius)["sd"]
+        reach = torch.maximum(pp, (x.p0 + x.u).square().sum(-1, keepdim=True)).sqrt_()  # R, (n, K, 1)
+        culled = _culled(torch.addcmul(sd_c, reach, tiles.spread, value=-1), reach, k)
+    sel = _Selection(n, nk, tiles, culled)
+    q = _segment_distance(sel.dense(x.p0 @ tiles.d), sel.dense(x.u @ tiles.d), sel.per_pair(f.view(-1, 1)),
+                          sel.per_pair(c.view(-1, 1)), sel.per_pair(pp.view(-1, 1)), sel.per_primitive(radius))
+    q.update(_logits(q.pop("sd"), q.pop("t"), k), sel=sel)
+    return q
+
+
+def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dict:
+    """Logits of the ellipsoids on their rows, with what the backward pass reuses.
+
+    In unit space the ray is o + t D (D = M d), closest to the centre at t = -o.D / D.D, in
+    pc = o + t D: unit distance du = |pc|, and metric = |diag(axes) pc| maps it back to metres
+    (sums of squares, free of cancellation); sd = metric (1 - 1 / du).
+    Culling: with semi-axes a_min..a_max and the centre c at distance delta from the ray's line
+    (delta >= delta_c - |c| chord, as for capsules), du >= delta / a_max; the closest point
+    t d = c + R diag(axes) pc gives t <= |c| + metric, and metric >= a_min du, so
+    sd / t >= a_min (du - 1) / (|c| + a_min du), which grows with du.
+    """
+    n, ne = x.eye.shape[:2]
+    culled = None
+    if cull:
+        axes = x.axes2.sqrt()
+        a_min, a_max = axes.amin(-1)[:, None], axes.amax(-1)[:, None]  # (E, 1)
+        centre = torch.linalg.solve(x.m, x.eye[..., None]).neg_()[..., 0]  # (n, E, 3) camera frame
+        cc = centre.square().sum(-1, keepdim=True)
+        along = centre @ tiles.centre  # (n, E, T)
+        reach = cc.sqrt()
+        delta = torch.addcmul(cc, along, along, value=-1).clamp_min_(0).sqrt_()
+        du = torch.addcmul(delta, reach, tiles.spread, value=-1).div_(a_max)
+        culled = _culled(du.sub(1).mul_(a_min), torch.addcmul(reach, a_min, du), k)
+    sel = _Selection(n, ne, tiles, culled)
+    dd = sel.dense3(x.m @ tiles.d)  # (rows, 3, slots)
+    o = sel.per_pair(x.eye.reshape(-1, 3))[..., None]  # (rows, 3, 1)
+    axes2 = sel.per_primitive(x.axes2)[..., None]
+    h = (dd * dd).sum(1)
+    te = torch.div((o * dd).sum(1), h).neg_()
+    pc = torch.addcmul(o, te[:, None], dd)
+    pc2 = pc * pc
+    du = pc2.sum(1).clamp_min_(_EPS_SQ).sqrt_()
+    metric = (pc2 * axes2).sum(1).clamp_min_(_EPS_SQ).sqrt_()
+    q = _logits(metric - metric / du, te, k)
+    q.update(dd=dd, o=o, axes2=axes2, h=h, pc=pc, du=du, metric=metric, sel=sel)
+    return q
+
+
+def _planes(x: _Inputs, tiles: _Tiles, k: _Constants) -> dict:
+    """The logits of n images on the tiles each primitive may reach, and 1 - coverage
+    keep_all (n, P') per slot: 1 - prod (1 - c_k) = 1 - exp(sum log(1 - sigmoid(z_k))).
+
+    From _CULL_FROM images on, a primitive is skipped on a tile where a bound proves every
+    logit clamped at -_MAX_LOGIT (coverage < 1e-17), so the image is the same either way.
+    """
+    cull = x.p0.shape[0] >= _CULL_FROM
+    cap, ell = _capsule_planes(x, tiles, k, cull), _ellipsoid_planes(x, tiles, k, cull)
+    log_keep = x.p0.new_zeros(x.p0.shape[0], tiles.d.shape[1])
+    for q in (cap, ell):
+        q["sigmoid"] = torch.sigmoid(q["z"])
+        q["sel"].add_per_slot(log_keep, torch.log1p(-q["sigmoid"]))
+    return dict(cap=cap, ell=ell, keep_all=log_keep.exp_())
+
+
+def _image(keep_all: torch.Tensor, tiles: _Tiles, k: _Constants) -> torch.Tensor:
+    return (1 - keep_all[:, tiles.slot]).mul_(k.arm - k.background).add_(k.background)
+
+
+def _capsule_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
+    """d loss / d p0 and u (n, K, 3), from d loss / d z over sigmoid(z) per slot (n, P')."""
+    n, nk = x.p0.shape[:2]
+    sel = q["sel"]
+    g_z = sel.per_slot(g_slot) * q["sigmoid"]
+    g_e, g_b, g_f, g_c, g_pp = _segment_distance_backward(*_logits_backward(g_z, q, k), q)
+    # e = d.p0, b = d.u per slot; f = u.p0, c = u.u, pp = p0.p0 per capsule.
+    g_ed, g_bd = (sel.to_dense(g) @ tiles.d.T for g in (g_e, g_b))  # (n, K, 3)
+    g_f, g_c, g_pp = (sel.sum_per_pair(g.sum(-1)).view(n, nk, 1) for g in (g_f, g_c, g_pp))
+    grad_p0 = torch.addcmul(g_ed, g_f, x.u).addcmul_(g_pp, x.p0, value=2)
+    grad_u = torch.addcmul(g_bd, g_f, x.p0).addcmul_(g_c, x.u, value=2)
+    return grad_p0, grad_u
+
+
+def _ellipsoid_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
+    """d loss / d m (n, E, 3, 3) and eye (n, E, 3), from d loss / d z over sigmoid(z) per slot."""
+    sel = q["sel"]
+    g_se, g_te = _logits_backward(sel.per_slot(g_slot) * q["sigmoid"], q, k)
+    te, du, metric, pc, dd, h, o = q["t"], q["du"], q["metric"], q["pc"], q["dd"], q["h"], q["o"]
     g_du2 = g_se * metric * 0.5 / (du * du * du)
     g_m2 = g_se * (1 - 1 / du) * 0.5 / metric
-    g_pc = torch.addcmul(g_du2[:, :, None], g_m2[:, :, None], x.axes2[..., None]).mul_(pc).mul_(2)
-    r = (g_t[:, nk:] + (g_pc * dd).sum(2)).div_(h)[:, :, None]  # d loss / d t over h
-    o = x.eye[..., None]
-    g_dd = (te[:, :, None] * g_pc).sub_(r * o).sub_(2 * r * te[:, :, None] * dd)
-    grad_m = g_dd @ d  # (n, E, 3, 3)
-    grad_eye = (g_pc - r * dd).sum(-1)
-    return grad_p0, grad_u, grad_m, grad_eye
+    g_pc = torch.addcmul(g_du2[:, None], g_m2[:, None], q["axes2"]).mul_(pc).mul_(2)  # (rows, 3, slots)
+    r = (g_te + (g_pc * dd).sum(1)).div_(h)[:, None]  # d loss / d t over h
+    g_dd = (te[:, None] * g_pc).sub_(r * o).sub_(2 * r * te[:, None] * dd)
+    grad_m = sel.to_dense(g_dd) @ tiles.d.T  # (n, E, 3, 3)
+    grad_eye = sel.sum_per_pair((g_pc - r * dd).sum(-1)).view_as(x.eye)
+    return grad_m, grad_eye
+
+
+def _chunk_backward(grad_image: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
+    """Gradients of the loss with respect to p0, u, m and eye of n images, given their planes
+    q from _planes."""
+    # d image / d z_k = (arm - background) keep_all sigmoid(z_k), per slot.
+    g_slot = grad_image.new_zeros(q["keep_all"].shape)
+    g_slot[:, tiles.slot] = grad_image
+    g_slot.mul_(q["keep_all"]).mul_(k.arm - k.background)
+    return (*_capsule_backward(g_slot, x, tiles, k, q["cap"]), *_ellipsoid_backward(g_slot, x, tiles, k, q["ell"]))
 
 
 class _SoftSilhouette(torch.autograd.Function):
@@ -258,15 +466,15 @@ class _SoftSilhouette(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, p0, u, m, eye, radius, axes2, d_t, k: _Constants):
-        x = _Inputs(p0, u, m, eye, radius, axes2, d_t)
+    def forward(ctx, p0, u, m, eye, radius, axes2, tiles: _Tiles, k: _Constants):
+        x = _Inputs(p0, u, m, eye, radius, axes2)
         ctx.save_for_backward(*x)
-        ctx.constants = k
+        ctx.tiles, ctx.constants = tiles, k
         keep = any(ctx.needs_input_grad) and not k.recompute
         images, ctx.planes = [], []
         for i in range(0, max(p0.shape[0], 1), k.chunk):  # an empty batch makes one empty chunk
-            q = _planes(x if p0.shape[0] <= k.chunk else x.rows(slice(i, i + k.chunk)), k)
-            images.append(_image(q["keep_all"], k))
+            q = _planes(x if p0.shape[0] <= k.chunk else x.rows(slice(i, i + k.chunk)), tiles, k)
+            images.append(_image(q["keep_all"], tiles, k))
             if keep:
                 ctx.planes.append(q)
         return images[0] if len(images) == 1 else torch.cat(images)
@@ -274,22 +482,15 @@ class _SoftSilhouette(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_image):
         x = _Inputs(*ctx.saved_tensors)
-        k = ctx.constants
+        tiles, k = ctx.tiles, ctx.constants
         parts = []
         for j, i in enumerate(range(0, max(x.p0.shape[0], 1), k.chunk)):
             xi = x if x.p0.shape[0] <= k.chunk else x.rows(slice(i, i + k.chunk))
-            q = ctx.planes[j] if ctx.planes else _planes(xi, k)
-            parts.append(_chunk_backward(grad_image[i:i + k.chunk], xi, k, q))
+            q = ctx.planes[j] if ctx.planes else _planes(xi, tiles, k)
+            parts.append(_chunk_backward(grad_image[i:i + k.chunk], xi, tiles, k, q))
         ctx.planes = None
         grads = parts[0] if len(parts) == 1 else [torch.cat(p) for p in zip(*parts)]
         return (*grads, None, None, None, None)
-
-
-def _unit_directions(rays: torch.Tensor) -> torch.Tensor:
-    """Rays (H, W, 3) -> unit directions (3, P), P = H * W, normalised again in the rays' dtype
-    (the capsule distances need |d| = 1)."""
-    d = rays.reshape(-1, 3)
-    return (d / d.norm(dim=-1, keepdim=True)).T.contiguous()
 
 
 class SoftSilhouetteShader(torch.nn.Module):
@@ -305,19 +506,19 @@ class SoftSilhouetteShader(torch.nn.Module):
     def __init__(self, settings: ShaderSettings | None = None):
         super().__init__()
         self.settings = settings or ShaderSettings()
-        self._directions = None  # (key of the rays, their unit directions (3, P)), reused between calls
+        self._tiles = None  # (key of the rays, their _Tiles), reused between calls
 
     def set_sharpness(self, sharpness: float) -> None:
         """Change the sharpness (e.g. from a SharpnessSchedule)."""
         self.settings = replace(self.settings, sharpness=float(sharpness))
 
-    def _ray_directions(self, rays: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    def _ray_tiles(self, rays: torch.Tensor, dtype: torch.dtype) -> _Tiles:
         if rays.ndim != 3 or rays.shape[-1] != 3:
             raise ValueError(f"Expected rays of shape (H, W, 3); got {tuple(rays.shape)}")
-        key = (rays.data_ptr(), rays._version, rays.shape, rays.device, dtype)
-        if self._directions is None or self._directions[0] != key:
-            self._directions = (key, _unit_directions(rays.detach().to(dtype)))
-        return self._directions[1]
+        key = (rays.data_ptr(), rays._version, rays.shape, rays.device, dtype, self.settings.tile_size)
+        if self._tiles is None or self._tiles[0] != key:
+            self._tiles = (key, _make_tiles(rays, self.settings.tile_size, dtype))
+        return self._tiles[1]
 
     def _shade(self, capsules: Capsules, ellipsoids: Ellipsoids, rays: torch.Tensor, pixel_angle: float,
                near: float, background: float, arm: float) -> torch.Tensor:
@@ -330,11 +531,11 @@ class SoftSilhouetteShader(torch.nn.Module):
         if m.shape != (b, e, 3, 3) or eye.shape != (b, e, 3) or axes.shape != (e, 3):
             raise ValueError("Expected ellipsoids with to_unit (B, E, 3, 3), eye (B, E, 3), semi_axes (E, 3); got "
                              f"{tuple(m.shape)}, {tuple(eye.shape)}, {tuple(axes.shape)}")
-        d_t = self._ray_directions(rays, p0.dtype)
+        tiles = self._ray_tiles(rays, p0.dtype)
         s = self.settings
         k = _Constants(s.sharpness / pixel_angle, float(near), s.depth_softness, background, arm, s.batch_chunk,
                        s.recompute)
-        image = _SoftSilhouette.apply(p0, u, m, eye, radius, axes.square(), d_t, k)
+        image = _SoftSilhouette.apply(p0, u, m, eye, radius, axes.square(), tiles, k)
         return image.reshape(b, *rays.shape[:2])
 
     def coverage(self, capsules: Capsules, ellipsoids: Ellipsoids, rays: torch.Tensor, *,

@@ -340,6 +340,42 @@ def test_batch_independence_and_chunking(model):
     assert torch.allclose(chunked(mu), batch, atol=1e-5)
 
 
+def test_tile_culling_changes_nothing():
+    """Culling (from 4 images per chunk) skips only tiles whose logits are clamped: the images and
+    gradients equal those of computing every primitive on every pixel (chunks of one image)."""
+    from renderers import soft_silhouette
+
+    poses = np.concatenate([gaussian_poses(10, 8), [STRADDLING_POSE, BEHIND_POSE]])
+    target = torch.linspace(0, 1, 56 * 80, dtype=torch.float64).reshape(1, 1, 56, 80)
+    results = []
+    for settings in ({"batch_chunk": 1}, {}, {"tile_size": 4}, {"tile_size": 16, "recompute": True}):
+        m = SilhouetteModel(shader=SoftSilhouetteShader(ShaderSettings(**settings))).double()
+        mu = torch.tensor(poses, requires_grad=True)
+        image = m(mu)
+        ((image - target) ** 2).sum().backward()
+        results.append((image.detach(), mu.grad))
+    for image, grad in results[1:]:
+        assert torch.allclose(image, results[0][0], rtol=0, atol=1e-12)
+        assert torch.allclose(grad, results[0][1], rtol=1e-9, atol=1e-7)  # clamped logits: < 1e-8
+    # ... and culling does skip most of the work.
+    m = SilhouetteModel().double()
+    mu = torch.tensor(poses)
+    caps, ells = m.primitives(m.kinematics(mu).links)
+    tiles = m.shader._ray_tiles(m.camera.rays, torch.float64)
+    s = m.shader.settings
+    k = soft_silhouette._Constants(s.sharpness / m.camera.pixel_angle, m.camera.near, s.depth_softness,
+                                   s.background, s.arm, s.batch_chunk, s.recompute)
+    x = soft_silhouette._Inputs(caps.start, caps.axis, ells.to_unit, ells.eye, caps.radius, ells.semi_axes.square())
+    kept = soft_silhouette._capsule_planes(x, tiles, k, cull=True)["z"].shape[0]
+    assert kept < 0.5 * caps.start.shape[0] * caps.start.shape[1] * tiles.centre.shape[1]
+
+
+def test_shader_gradcheck_with_culling():
+    m = small_model(sharpness=3.0, tile_size=4)
+    mu = torch.tensor(gaussian_poses(4, 9), requires_grad=True)
+    assert torch.autograd.gradcheck(m, (mu,), eps=1e-6, atol=1e-7, rtol=1e-4)
+
+
 # -- model ----------------------------------------------------------------------------------------
 
 def test_model_gradcheck_float64():
