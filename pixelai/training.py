@@ -45,6 +45,13 @@ class TrainConfig:
             raise ValueError(f"Expected positive max_steps, eval_every and patience; got {self}")
 
 
+RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on other threads
+
+
+def _run_identity(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
+
+
 def split_indices(n: int, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A seeded permutation split into (train, test) indices."""
     perm = np.random.default_rng(seed).permutation(n)
@@ -113,9 +120,11 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     last = out / "last.pt"
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=True)
-        if state["config"] != asdict(cfg) or state["dataset"] != str(dataset_path):
-            raise ValueError(f"Expected to resume {last} with the same config and dataset; got config "
-                             f"{state['config']} / {state['dataset']} there, {asdict(cfg)} / {dataset_path} now")
+        if (_run_identity(state["config"]) != _run_identity(asdict(cfg))
+                or state["dataset"] != str(dataset_path)):
+            raise ValueError(f"Expected to resume {last} with the same config (up to {RESUME_MAY_CHANGE}) and "
+                             f"dataset; got config {state['config']} / {state['dataset']} there, "
+                             f"{asdict(cfg)} / {dataset_path} now")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])

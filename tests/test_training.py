@@ -51,10 +51,7 @@ def test_resume_gives_the_same_weights(dataset, tmp_path):
     part = tmp_path / "part"
     cfg = TrainConfig(**{**CFG, "max_steps": 20})
     train(dataset, part, cfg, show_progress=False)
-    # Continue the interrupted run to the full length (same config apart from the bound).
-    state = torch.load(part / "last.pt", weights_only=True)
-    state["config"]["max_steps"] = CFG["max_steps"]
-    torch.save(state, part / "last.pt")
+    # Continue the interrupted run to the full length.
     train(dataset, part, TrainConfig(**CFG), show_progress=False)
     a = torch.load(full / "last.pt", weights_only=True)["model"]
     b = torch.load(part / "last.pt", weights_only=True)["model"]
@@ -65,3 +62,6 @@ def test_resume_refuses_another_config(dataset, tmp_path):
     train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 10}), show_progress=False)
     with pytest.raises(ValueError, match="same config"):
         train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 10, "lr": 5e-4}), show_progress=False)
+    # The thread count and the step bound may change.
+    train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "threads": 2}), show_progress=False)
+    assert json.loads((tmp_path / "history.json").read_text())["step"][-1] == 20
