@@ -7,29 +7,7 @@ import torch
 
 from pixelai import ActiveInferenceAgent, DivergenceError, ForwardModel, InferenceParams, run_closed_loop
 
-JOINTS = ("LShoulderPitch", "LShoulderRoll")
-
-
-class LinearModel(ForwardModel):
-    """g(mu) = A mu + 0.5 on a 3x4 image; the attractor's free energy has its minimum at the goal."""
-
-    joint_names = JOINTS
-    image_shape = (3, 4)
-
-    def __init__(self):
-        super().__init__()
-        gen = torch.Generator().manual_seed(0)
-        self.register_buffer("A", (torch.rand(12, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
-
-    def predict(self, mu):
-        return (mu @ self.A.T.to(mu.dtype) + 0.5).reshape(-1, 1, *self.image_shape)
-
-
-class PoisonModel(LinearModel):
-    """NaN wherever mu_0 > 1."""
-
-    def predict(self, mu):
-        return super().predict(mu) + 0.0 * torch.log(1.0 - mu[:, :1]).reshape(-1, 1, 1, 1)
+from .toy_models import LinearModel, PoisonModel
 
 
 class IntegratorWorld:

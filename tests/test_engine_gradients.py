@@ -5,45 +5,15 @@ import math
 import pytest
 import torch
 
-from pixelai import ActiveInferenceAgent, ForwardModel, InferenceParams, perceive
+from pixelai import ActiveInferenceAgent, InferenceParams, perceive
 from pixelai.free_energy import (action_derivative, adapt_sigma_v, attractor_free_energy, attractor_term,
                                  belief_derivative, clip_action, euler_step, gate_command, mean_squared,
                                  perception_term, predict_with_graph, prediction_error, to_normalized,
                                  visual_free_energy)
 
+from .toy_models import LinearModel, SmoothModel
+
 JOINTS = ("LShoulderPitch", "LShoulderRoll", "LElbowYaw")
-
-
-class SmoothModel(ForwardModel):
-    """sigmoid(W tanh(V mu + c)) on a 5x6 image; counts its forward calls."""
-
-    joint_names = JOINTS
-    image_shape = (5, 6)
-
-    def __init__(self, seed=0):
-        super().__init__()
-        gen = torch.Generator().manual_seed(seed)
-        self.register_buffer("V", torch.randn(10, 3, generator=gen, dtype=torch.float64))
-        self.register_buffer("c", torch.randn(10, generator=gen, dtype=torch.float64) * 0.1)
-        self.register_buffer("W", torch.randn(30, 10, generator=gen, dtype=torch.float64) * 0.5)
-        self.calls = 0
-
-    def predict(self, mu):
-        self.calls += 1
-        return torch.sigmoid(torch.tanh(mu @ self.V.T + self.c) @ self.W.T).reshape(-1, 1, 5, 6)
-
-
-class LinearModel(ForwardModel):
-    joint_names = JOINTS
-    image_shape = (5, 6)
-
-    def __init__(self):
-        super().__init__()
-        gen = torch.Generator().manual_seed(1)
-        self.register_buffer("A", (torch.rand(30, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
-
-    def predict(self, mu):
-        return (mu @ self.A.T + 0.5).reshape(-1, 1, 5, 6)
 
 
 def central_difference(f, v: torch.Tensor, h: float = 1e-6) -> torch.Tensor:
@@ -58,7 +28,7 @@ def central_difference(f, v: torch.Tensor, h: float = 1e-6) -> torch.Tensor:
 
 @pytest.fixture
 def setup():
-    model = SmoothModel()
+    model = SmoothModel(JOINTS, (5, 6), seed=0, hidden=10, w_scale=0.5)
     gen = torch.Generator().manual_seed(5)
     mu = (torch.rand(4, 3, generator=gen, dtype=torch.float64) - 0.5)
     with torch.no_grad():
@@ -109,7 +79,7 @@ def test_both_terms_share_one_forward_pass(setup):
 
 def test_action_derivative_is_minus_the_gradient_through_the_integrator():
     """Linear g: x(a) = g(q + a dt) exactly, so -dF_g/da = -dt A^T (x - g(mu)) / Sigma_v = a_dot."""
-    model, dt, sigma_v = LinearModel(), 0.065, 0.7
+    model, dt, sigma_v = LinearModel(JOINTS, (5, 6), seed=1), 0.065, 0.7
     q = torch.tensor([[0.1, 0.2, -0.3], [0.0, 0.4, 0.1]], dtype=torch.float64)
     mu = q + torch.tensor([[0.05, -0.02, 0.1], [-0.1, 0.0, 0.03]], dtype=torch.float64)
     leaf, g = predict_with_graph(model, mu)

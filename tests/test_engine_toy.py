@@ -6,47 +6,10 @@ import math
 import pytest
 import torch
 
-from pixelai import DivergenceError, ForwardModel, InferenceParams, perceive
+from pixelai import DivergenceError, InferenceParams, perceive
 from pixelai.inference_params import CHAIN_FACTOR
 
-JOINTS = ("LShoulderPitch", "LShoulderRoll")  # |mu| < 0.3 rad stays well inside their limits
-
-
-class LinearModel(ForwardModel):
-    """g(mu) = A mu + b on a 3x4 image (12 pixels, 2 joints)."""
-
-    joint_names = JOINTS
-    image_shape = (3, 4)
-
-    def __init__(self, seed=0, input_scale=None):
-        super().__init__()
-        gen = torch.Generator().manual_seed(seed)
-        self.register_buffer("A", (torch.rand(12, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
-        self.register_buffer("b", torch.full((12,), 0.5, dtype=torch.float64))
-        if input_scale is not None:
-            self.register_buffer("input_scale", torch.tensor(input_scale, dtype=torch.float64))
-
-    def predict(self, mu):
-        return (mu @ self.A.T + self.b).reshape(-1, 1, *self.image_shape)
-
-
-class TanhModel(ForwardModel):
-    """A smooth nonlinear g: sigmoid(W tanh(V mu + c)) on a 4x5 image."""
-
-    joint_names = JOINTS
-    image_shape = (4, 5)
-
-    def __init__(self, seed=1):
-        super().__init__()
-        gen = torch.Generator().manual_seed(seed)
-        self.V = torch.nn.Parameter(torch.randn(8, 2, generator=gen, dtype=torch.float64))
-        self.c = torch.nn.Parameter(torch.randn(8, generator=gen, dtype=torch.float64) * 0.1)
-        self.W = torch.nn.Parameter(torch.randn(20, 8, generator=gen, dtype=torch.float64))
-        self.drop = torch.nn.Dropout(0.5)
-
-    def predict(self, mu):
-        return torch.sigmoid(self.drop(torch.tanh(mu @ self.V.T + self.c)) @ self.W.T).reshape(-1, 1, 4, 5)
-
+from .toy_models import LinearModel, PoisonModel, SmoothModel
 
 def params(**kw):
     base = dict(sigma_v=1e-2, dt=0.1, k=1.0)
@@ -166,7 +129,7 @@ def test_sigma_v_changes_exactly_once_when_the_threshold_is_crossed():
 
 # -- batches, early exit, limits ------------------------------------------------------------------
 def test_batch_equals_separate_runs_and_model_mode_is_restored():
-    model = TanhModel().train()  # perceive must switch dropout off and restore the mode
+    model = SmoothModel(dropout=0.5, trainable=True).train()  # perceive must switch dropout off and restore the mode
     gen = torch.Generator().manual_seed(3)
     q = (torch.rand(3, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.6
     with torch.no_grad():
@@ -223,13 +186,6 @@ def test_belief_is_clamped_to_the_joint_limits():
 
 
 # -- divergence and bad input ---------------------------------------------------------------------
-class PoisonModel(LinearModel):
-    """Linear, but NaN wherever mu_0 > 1 (log of a negative number)."""
-
-    def predict(self, mu):
-        return super().predict(mu) + 0.0 * torch.log(1.0 - mu[:, :1]).reshape(-1, 1, 1, 1)
-
-
 def test_divergence_raises_for_one_trial_and_marks_batched_trials_failed():
     model = PoisonModel()
     x = observation(LinearModel(), [[0.1, 0.1], [0.1, 0.1], [0.1, 0.1]])
@@ -324,7 +280,7 @@ def test_cuda_inputs_run_on_cuda():
 def test_forward_mode_jacobian_matches_autograd():
     from pixelai.free_energy import jacobian_forward
 
-    model = TanhModel().eval()
+    model = SmoothModel(dropout=0.5, trainable=True).eval()
     mu = torch.tensor([[0.1, -0.2], [0.3, 0.05]], dtype=torch.float64)
     g, jac = jacobian_forward(model, mu)
     torch.testing.assert_close(g, model(mu).flatten(1))
