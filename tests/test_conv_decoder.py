@@ -105,9 +105,9 @@ def test_bad_construction_and_inputs():
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
 
 
-SHIPPED_MAX_TEST_MSE = 0.0017
-"""The shipped checkpoint's held-out MSE bound: it recorded 0.00165 after 6300 steps. The
-project's target is the authors' 0.0015; training resumes from training/decoder_sim (README)."""
+SHIPPED_MAX_TEST_MSE = 0.0015
+"""The shipped checkpoint's held-out MSE bound (the authors' figure): it recorded 0.001495 after
+9700 steps; training resumes from training/decoder_sim (README)."""
 
 
 def test_shipped_checkpoint_quality():
@@ -115,3 +115,26 @@ def test_shipped_checkpoint_quality():
     meta = m.metadata
     assert meta["test_mse"] <= SHIPPED_MAX_TEST_MSE, f"shipped decoder test MSE {meta['test_mse']}"
     assert "data_seed" in meta and "dataset_provenance" in meta
+
+
+def test_shipped_checkpoint_predicts_the_world():
+    """On fresh seeded poses from the authors' Gaussian (the benchmark's cores), the shipped
+    decoder's mean squared error against the world's observations is 0.0018 (median 0.0012)."""
+    pytest.importorskip("pybullet")
+    from pixelai.constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+    from renderers.nao_world import NaoWorld
+
+    lo, hi = (np.array([JOINT_LIMITS[n][i] for n in JOINT_NAMES]) for i in (0, 1))
+    rng = np.random.default_rng(123)
+    poses, views = [], []
+    with NaoWorld(noise_std=0.007, seed=5) as world:
+        while len(poses) < 64:
+            q = np.clip(rng.multivariate_normal(NAO_GAUSSIAN_MEAN, NAO_GAUSSIAN_COV), lo, hi)
+            view = world.reset(q)
+            if world.arm_coverage() > 0.04:
+                poses.append(q)
+                views.append(view)
+    with torch.no_grad():
+        pred = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT).eval()(torch.tensor(np.array(poses), dtype=torch.float32))
+    mse = ((pred.numpy() - np.array(views)) ** 2).mean(axis=(1, 2, 3))
+    assert mse.mean() < 0.0025 and np.median(mse) < 0.0016, (mse.mean(), np.median(mse))
