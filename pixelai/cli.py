@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from .benchmark.cli import add_benchmark_parser
+from .data import GAUSSIANS
 
 
 def _make_dataset(args) -> int:
@@ -16,7 +17,7 @@ def _make_dataset(args) -> int:
 
     cfg = DatasetConfig(samples=args.samples, uniform_fraction=args.uniform_fraction,
                         operator_fraction=args.operator_fraction, seed=args.seed, min_coverage=args.min_coverage,
-                        noise_std=args.noise_std,
+                        noise_std=args.noise_std, gaussian=args.gaussian,
                         resolution=tuple(args.resolution) if args.resolution else None)
     data = make_dataset(cfg, show_progress=not args.quiet)
     path = save_dataset(data, args.out)
@@ -31,7 +32,7 @@ def _train(args) -> int:
                       batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads)
     summary = train(args.dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
-                    max_seconds=args.max_seconds)
+                    max_seconds=args.max_seconds, init=args.init)
     print(json.dumps(summary, indent=2))
     if args.export:
         shutil.copyfile(Path(args.out) / "best.pt", args.export)
@@ -59,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Gaussian pixel noise std on [0, 1], as the paper's simulated camera (default: %(default)s)")
     d.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"),
                    help="raw render resolution (default: the world's standard resolution)")
+    d.add_argument("--gaussian", choices=GAUSSIANS, default="fitted",
+                   help="the third set's Gaussian: 'fitted' by maximum likelihood to this operator set (the paper's "
+                        "method) or 'authors', the one the authors fitted to theirs, which the benchmark draws its "
+                        "cores from (default: %(default)s)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_make_dataset)
 
@@ -80,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     t.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")
+    t.add_argument("--init", default=None, help="start from this ConvDecoder checkpoint (fine-tuning, e.g. "
+                   "pixelai/checkpoints/decoder_sim.pt; its joint normalisation is kept) instead of a fresh one")
     t.add_argument("--export", default=None, help="copy best.pt here when done (e.g. pixelai/checkpoints/decoder_sim.pt)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)

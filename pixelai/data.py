@@ -3,7 +3,9 @@
 1. uniform: joint angles uniform within the limits, kept when the arm is in view;
 2. operator: smooth trajectories through random waypoints where the hand is near the image
    centre (a simulated operator), sampled at the camera rate (15 Hz);
-3. gaussian: samples of a Gaussian fitted by maximum likelihood to the operator set.
+3. gaussian: samples of a Gaussian fitted by maximum likelihood to the operator set (or, with
+   gaussian="authors", of the Gaussian the authors fitted to their operator set, facts.md, which
+   the benchmark draws its cores from).
 
 Every kept view passes the same coverage filter: the arm covers more than `min_coverage` of
 the frame (facts.md: 4 %, the benchmark's filter for cores). Needs pybullet (renderers).
@@ -24,6 +26,7 @@ from .atomic_io import atomic_path
 from .constants import JOINT_LIMITS, JOINT_NAMES
 
 METHODS = ("uniform", "operator", "gaussian")
+GAUSSIANS = ("fitted", "authors")  # the third set's Gaussian: fitted to this operator set, or the authors' fit
 DATASET_FORMAT = 1
 
 
@@ -41,6 +44,7 @@ class DatasetConfig:
     operator_speed: float = 0.6  # rad/s, typical joint-space speed of the operator's hand
     centre_box: float = 0.25  # waypoint hand within +-centre_box of the image centre (fraction)
     resolution: tuple[int, int] | None = None  # None: the world's standard resolution
+    gaussian: str = "fitted"  # "fitted" (ML fit to the operator set) or "authors" (facts.md, the benchmark's)
 
     def __post_init__(self):
         if self.samples < 10:
@@ -53,6 +57,8 @@ class DatasetConfig:
         if not (self.noise_std >= 0 and self.camera_rate_hz > 0 and self.operator_speed > 0 and 0 < self.centre_box <= 0.5):
             raise ValueError("Expected noise_std >= 0, camera_rate_hz > 0, operator_speed > 0, centre_box in (0, 0.5]; got "
                              f"{self.noise_std}, {self.camera_rate_hz}, {self.operator_speed}, {self.centre_box}")
+        if self.gaussian not in GAUSSIANS:
+            raise ValueError(f"Expected gaussian in {GAUSSIANS}; got {self.gaussian!r}")
 
     def counts(self) -> dict[str, int]:
         n_uniform = round(self.samples * self.uniform_fraction)
@@ -156,7 +162,13 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
         qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar)
         qo, io = sample_operator(world, counts["operator"], rng, cfg, bar)
         mean, cov = fit_gaussian(qo)
-        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, mean, cov, bar)
+        if cfg.gaussian == "authors":
+            from .constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+
+            qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, np.array(NAO_GAUSSIAN_MEAN),
+                                     np.array(NAO_GAUSSIAN_COV), bar)
+        else:
+            qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, mean, cov, bar)
         resolution = world.resolution
     bar.close()
     angles = np.concatenate([qu, qo, qg]).astype(np.float32)

@@ -93,10 +93,11 @@ def _plot_curve(history: dict, path: Path) -> None:
 
 
 def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=None, show_progress: bool = True,
-          max_seconds: float | None = None) -> dict:
+          max_seconds: float | None = None, init=None) -> dict:
     """Train (or resume) in `out_dir`: last.pt (resume state), best.pt (best test checkpoint),
     history.json and loss_curve.png. Returns the summary. `max_seconds` stops cleanly early
-    (resumable)."""
+    (resumable). `init`: a ConvDecoder checkpoint to start from (fine-tuning; its joint
+    normalisation is kept) instead of a fresh seeded initialisation."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
@@ -110,8 +111,12 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     xt, yt = angles[test_idx].to(device), images[test_idx].to(device)
 
     torch.manual_seed(cfg.seed)
-    jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
-    model = ConvDecoder(jmin.numpy(), jmax.numpy()).to(device)
+    if init is None:
+        jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
+        model = ConvDecoder(jmin.numpy(), jmax.numpy()).to(device)
+    else:
+        model = ConvDecoder.from_checkpoint(init).to(device)
+    init = None if init is None else str(init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -121,10 +126,10 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=True)
         if (_run_identity(state["config"]) != _run_identity(asdict(cfg))
-                or state["dataset"] != str(dataset_path)):
-            raise ValueError(f"Expected to resume {last} with the same config (up to {RESUME_MAY_CHANGE}) and "
-                             f"dataset; got config {state['config']} / {state['dataset']} there, "
-                             f"{asdict(cfg)} / {dataset_path} now")
+                or state["dataset"] != str(dataset_path) or state.get("init") != init):
+            raise ValueError(f"Expected to resume {last} with the same config (up to {RESUME_MAY_CHANGE}), "
+                             f"dataset and init; got {state['config']} / {state['dataset']} / {state.get('init')} "
+                             f"there, {asdict(cfg)} / {dataset_path} / {init} now")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -137,14 +142,14 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
         order, pos = torch.randperm(len(xa), generator=gen), 0
 
     meta = {"dataset": str(dataset_path), "dataset_provenance": data["provenance"], "train_config": asdict(cfg),
-            "data_seed": data["provenance"]["config"]["seed"]}
+            "data_seed": data["provenance"]["config"]["seed"], "init": init}
 
     def save_state():
         atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                            "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step,
                            "best": best, "best_step": best_step, "elapsed": elapsed, "config": asdict(cfg),
-                           "dataset": str(dataset_path), "history": json.dumps(history), "order": order,
-                           "pos": pos}, last)
+                           "dataset": str(dataset_path), "init": init, "history": json.dumps(history),
+                           "order": order, "pos": pos}, last)
         atomic_text(out / "history.json", json.dumps(history))
         _plot_curve(history, out / "loss_curve.png")
 

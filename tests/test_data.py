@@ -63,3 +63,18 @@ def test_bad_config():
         DatasetConfig(uniform_fraction=0.7, operator_fraction=0.5)
     with pytest.raises(ValueError, match="samples"):
         DatasetConfig(samples=0)
+    with pytest.raises(ValueError, match="gaussian"):
+        DatasetConfig(gaussian="mine")
+
+
+def test_authors_gaussian_option(small):
+    """gaussian="authors" draws the third set from facts.md's Gaussian; the rest is unchanged."""
+    from pixelai.constants import NAO_GAUSSIAN_MEAN
+
+    data = make_dataset(DatasetConfig(samples=60, seed=5, gaussian="authors"), show_progress=False)
+    assert data["provenance"]["config"]["gaussian"] == "authors"
+    first = data["method"] < METHODS.index("gaussian")
+    assert np.array_equal(data["angles"][first], small["angles"][first])
+    gauss = data["angles"][~first]
+    assert not np.array_equal(gauss, small["angles"][~first])
+    assert np.abs(gauss.mean(axis=0) - NAO_GAUSSIAN_MEAN).max() < 0.25

@@ -65,3 +65,17 @@ def test_resume_refuses_another_config(dataset, tmp_path):
     # The thread count and the step bound may change.
     train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "threads": 2}), show_progress=False)
     assert json.loads((tmp_path / "history.json").read_text())["step"][-1] == 20
+
+
+def test_init_starts_from_a_checkpoint_and_keeps_its_normalisation(dataset, tmp_path):
+    first = tmp_path / "first"
+    train(dataset, first, TrainConfig(**{**CFG, "max_steps": 20}), show_progress=False)
+    base = ConvDecoder.from_checkpoint(first / "best.pt")
+    cfg = TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10, "lr": 1e-12})  # a step too small to move it
+    train(dataset, tmp_path / "tuned", cfg, show_progress=False, init=first / "best.pt")
+    tuned = ConvDecoder.from_checkpoint(tmp_path / "tuned" / "best.pt")
+    assert tuned.metadata["init"] == str(first / "best.pt")
+    for key, value in base.state_dict().items():
+        assert torch.allclose(tuned.state_dict()[key], value, atol=1e-8), key
+    with pytest.raises(ValueError, match="init"):
+        train(dataset, tmp_path / "tuned", cfg, show_progress=False)
