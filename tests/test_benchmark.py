@@ -73,6 +73,21 @@ def test_config_is_validated():
         BenchmarkConfig(tasks=("dance",))
     with pytest.raises(ValueError, match="levels"):
         BenchmarkConfig(levels=(4,))
+    with pytest.raises(ValueError, match="model options"):
+        BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
+
+
+def test_model_options_from_the_command_line():
+    import argparse
+
+    from pixelai.benchmark.cli import add_arguments, config_from_args
+
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    cfg = config_from_args(ap.parse_args(["--model-option", "decoder:path=runs/mine/best.pt"]))
+    assert cfg.options_for("decoder") == {"path": "runs/mine/best.pt"} and cfg.options_for("silhouette") == {}
+    with pytest.raises(SystemExit, match="MODEL:KEY=VALUE"):
+        config_from_args(ap.parse_args(["--model-option", "decoder-path"]))
 
 
 # -- a reduced benchmark: resumable results and the regression thresholds -----------------------

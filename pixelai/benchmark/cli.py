@@ -34,6 +34,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")
     ap.add_argument("--device", default="cpu", help="torch device for the models, e.g. cpu or cuda (default: %(default)s)")
+    ap.add_argument("--model-option", action="append", default=[], metavar="MODEL:KEY=VALUE",
+                    help="a string option for load_forward_model of one model, repeatable, e.g. "
+                         "decoder:path=runs/mine/best.pt to benchmark another decoder checkpoint")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -46,6 +49,14 @@ def config_from_args(args):
     if unknown:
         raise SystemExit(f"Expected model names from {available_forward_models()}; got {unknown}")
 
+    options = []
+    for text in args.model_option:
+        model, sep, rest = text.partition(":")
+        key, eq, value = rest.partition("=")
+        if not (sep and eq and key) or model not in args.models:
+            raise SystemExit(f"Expected --model-option MODEL:KEY=VALUE with MODEL among {args.models}; got {text!r}")
+        options.append((model, key, value))
+
     def pick(value, key, full):
         return value if value is not None else (QUICK[key] if args.quick else full)
 
@@ -55,7 +66,7 @@ def config_from_args(args):
                            perception_steps=pick(args.perception_steps, "perception_steps", 5000),
                            action_steps=pick(args.action_steps, "action_steps", 1500),
                            early_exit=not args.no_early_exit, method=args.method,
-                           chunk=args.chunk, device=args.device)
+                           chunk=args.chunk, device=args.device, model_options=tuple(options))
 
 
 def run_from_args(args) -> int:

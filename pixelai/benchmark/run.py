@@ -40,6 +40,8 @@ class BenchmarkConfig:
 
     method: "newton" (the project's Laplace-Newton updates of perception and action, tens to
     hundreds of steps) or "gradient" (the paper's Algorithm 1, thousands of steps).
+    model_options: (model, key, value) string options for load_forward_model, e.g.
+    (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
 
     models: tuple[str, ...] = ("decoder", "silhouette")
@@ -52,6 +54,7 @@ class BenchmarkConfig:
     method: str = "newton"
     chunk: int = 100
     device: str = "cpu"
+    model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
         bad_tasks = set(self.tasks) - set(TASKS)
@@ -64,6 +67,13 @@ class BenchmarkConfig:
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
+        for option in self.model_options:
+            if len(option) != 3 or option[0] not in self.models:
+                raise ValueError(f"Expected model options (model, key, value) for models {self.models}; got {option}")
+
+    def options_for(self, model: str) -> dict[str, str]:
+        """The load_forward_model options of one model."""
+        return {key: value for name, key, value in self.model_options if name == model}
 
     def to_json(self) -> dict:
         """The configuration as plain JSON values (tuples become lists), comparable with a saved one."""
@@ -123,7 +133,7 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
     world = NaoWorld(noise_std=cfg.trials.noise_std, seed=cfg.trials.seed + 1) if "action" in cfg.tasks else None
     try:
         for name in cfg.models:
-            model = load_forward_model(name).to(cfg.device).eval()
+            model = load_forward_model(name, **cfg.options_for(name)).to(cfg.device).eval()
             for task in cfg.tasks:
                 for level in cfg.levels:
                     todo = [(i, rows) for i, rows in enumerate(chunks)
