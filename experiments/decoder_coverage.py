@@ -2,13 +2,15 @@
 benchmark's cores lie from its training data.
 
     python experiments/decoder_coverage.py --results results/full_perception
-        [--dataset data/sim_nao_3200.npz] [--samples 32] [--seed 0] [--out runs/decoder_coverage]
+        [--checkpoint pixelai/checkpoints/decoder_sim.pt] [--dataset DATASET] [--samples 32] [--seed 0]
+        [--out runs/decoder_coverage]
 
 1. Bias at the truth: the benchmark's Newton perception (level-1 preset, 300 steps) started at
    the true angles, on `--samples` seeded held-out and training images of the dataset and on the
    benchmark's cores. Its final MAE per joint is the shipped decoder's own bias, with no search
    from afar involved.
-2. Coverage: for every core of the results directory's level-1 decoder perception trials, the
+2. Coverage: for every core of the results directory's level-1 decoder perception trials (a run
+   of the same checkpoint: `compare_models.py --model-option decoder:path=...`), the
    mean error over its tests against the mean distance (angles min-max normalised over the
    dataset) from the core to its 10 nearest training poses: Pearson r, and the mean error by
    thirds of that distance.
@@ -49,8 +51,10 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", type=Path, required=True, help="a benchmark results directory with decoder "
                     "perception at level 1 (e.g. results/full_perception)")
-    ap.add_argument("--dataset", type=Path, default=Path("data/sim_nao_3200.npz"),
-                    help="the decoder's training dataset (pixelai make-dataset)")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="a ConvDecoder checkpoint (default: the shipped one)")
+    ap.add_argument("--dataset", type=Path, default=None,
+                    help="the decoder's training dataset (default: the one its metadata names)")
     ap.add_argument("--samples", type=int, default=32, help="dataset images per split for the bias at the truth")
     ap.add_argument("--seed", type=int, default=0, help="seed of the dataset images picked")
     ap.add_argument("--out", type=Path, default=Path("runs/decoder_coverage"))
@@ -73,10 +77,11 @@ def main(argv=None) -> dict:
     runs = load_results(args.results, "decoder", "perception", 1)
     if runs is None:
         ap.error(f"Expected decoder perception level-1 chunks in {args.results}/chunks; got none")
-    data = load_dataset(args.dataset)
+    model = load_forward_model("decoder", path=args.checkpoint).eval()
+    dataset = args.dataset or Path(model.metadata["dataset"])
+    data = load_dataset(dataset)
     angles, images, method = (np.asarray(data[k]) for k in ("angles", "images", "method"))
     angles = angles.astype(np.float64)
-    model = load_forward_model("decoder").eval()
     train_cfg = model.metadata["train_config"]
     train_idx, test_idx = split_indices(len(angles), train_cfg["test_fraction"], train_cfg["seed"])
     rng = np.random.default_rng(args.seed)
@@ -98,7 +103,8 @@ def main(argv=None) -> dict:
     near = np.sort(dist, axis=1)[:, :NEIGHBOURS].mean(axis=1)
     order = np.array_split(np.argsort(near), 3)
     report = {
-        "results": str(args.results), "dataset": str(args.dataset), "samples": args.samples, "seed": args.seed,
+        "results": str(args.results), "checkpoint": str(args.checkpoint or "shipped"), "dataset": str(dataset),
+        "samples": args.samples, "seed": args.seed,
         "bias_at_truth_mae_deg": bias,
         "cores": len(cores), "pearson_r_error_vs_distance": round(float(np.corrcoef(core_err, near)[0, 1]), 3),
         "mean_error_deg_by_distance_third": [round(float(core_err[o].mean()), 3) for o in order],
