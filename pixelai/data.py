@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic_io import atomic_path
-from .constants import JOINT_LIMITS, JOINT_NAMES
+from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
 
 METHODS = ("uniform", "operator", "gaussian")
 GAUSSIANS = ("fitted", "authors")  # the third set's Gaussian: fitted to this operator set, or the authors' fit
@@ -103,8 +103,6 @@ def _centred_waypoint(world, rng, cfg, mean, cov):
 
 def sample_operator(world, n, rng, cfg, progress=None):
     """Minimum-jerk moves between hand-centred waypoints, sampled at the camera rate."""
-    from .constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
-
     # The operator's waypoints come from a broad prior around the working area of the arm.
     mean, cov = np.array(NAO_GAUSSIAN_MEAN), 2.0 * np.array(NAO_GAUSSIAN_COV)
     angles, images = [], []
@@ -162,13 +160,8 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
         qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar)
         qo, io = sample_operator(world, counts["operator"], rng, cfg, bar)
         mean, cov = fit_gaussian(qo)
-        if cfg.gaussian == "authors":
-            from .constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
-
-            qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, np.array(NAO_GAUSSIAN_MEAN),
-                                     np.array(NAO_GAUSSIAN_COV), bar)
-        else:
-            qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, mean, cov, bar)
+        drawn = (np.array(NAO_GAUSSIAN_MEAN), np.array(NAO_GAUSSIAN_COV)) if cfg.gaussian == "authors" else (mean, cov)
+        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, *drawn, bar)
         resolution = world.resolution
     bar.close()
     angles = np.concatenate([qu, qo, qg]).astype(np.float32)
