@@ -33,6 +33,8 @@ from pixelai.benchmark.trials import TrialConfig, build_trial_set
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="decoder", help="registry name (default: %(default)s)")
+    ap.add_argument("--model-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a string option for load_forward_model, repeatable (e.g. path=runs/mine/best.pt)")
     ap.add_argument("--task", choices=["perception", "action"], default="perception")
     ap.add_argument("--level", type=int, choices=[1, 2, 3], default=1)
     ap.add_argument("--cores", type=int, default=6, help="cores of the tuning set (default: %(default)s)")
@@ -45,6 +47,8 @@ def main(argv=None):
     ap.add_argument("--beta", nargs="+", type=float, default=[None], help="attractor gains to try (action)")
     ap.add_argument("--damping", nargs="+", type=float, default=[None], help="action damping values to try (1/s)")
     ap.add_argument("--k", nargs="+", type=float, default=[None], help="belief gains K to try")
+    ap.add_argument("--jacobian-tol", type=float, default=0.0,
+                    help="action, newton: Jacobian reuse tolerance (rad; see ActiveInferenceAgent; default: %(default)s)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -53,7 +57,10 @@ def main(argv=None):
     ts = build_trial_set(TrialConfig(n_cores=args.cores, tests_per_core=args.tests_per_core, seed=args.seed))
     target, starts = ts.trials(args.level)
     truth, images = ts.cores[target], ts.core_images[target]
-    model = load_forward_model(args.model).eval()
+    options = dict(text.split("=", 1) for text in args.model_option if "=" in text)
+    if len(options) != len(args.model_option):
+        raise SystemExit(f"Expected --model-option KEY=VALUE; got {args.model_option}")
+    model = load_forward_model(args.model, **options).eval()
     base = {m: benchmark_params(args.model, args.task, args.level, m) for m in ("gradient", "newton")}
     rows = []
     world = None
@@ -77,7 +84,8 @@ def main(argv=None):
             s = summarise_perception(r["mu"], truth, r["steps"], r["failed"])
             score = f"MAE {s['mean_mae_deg']:.3f} deg, within 1 deg {s['within_1deg']:.0%}"
         else:
-            r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method)
+            r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method,
+                           jacobian_tol=args.jacobian_tol if method == "newton" else 0.0)
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0

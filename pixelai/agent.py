@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from .free_energy import (action_derivative, adapt_sigma_v, attractor_term, belief_derivative, clip_action,
-                          euler_step, gate_command, jacobian_forward, mean_squared, metric_solve,
+                          euler_step, gate_command, jacobian_forward, mean_squared, metric_solve, solve_metric,
                           perception_term, predict_with_graph,
                           prediction_error, to_normalized)
 from .inference_params import InferenceParams
@@ -55,17 +55,27 @@ class ActiveInferenceAgent:
     the inverse Laplace precision (free_energy.metric_solve), so they are displacements in
     radians and every joint direction moves at the same rate; Sigma_v then sets the stiffness
     (s^2) of the spring between q and mu and beta the rate (1/s) of the attractor.
+    jacobian_tol (newton only, rad): the metric J^T J comes from a Jacobian reused until the
+    trial's belief has moved more than this (max over joints) from where it was taken, while
+    the gradients J^T e_v and J^T (rho - g) stay exact (backward passes on the step's single
+    forward pass), so the fixed points are those of the full Newton update. The Jacobian costs
+    about 2n forward passes, the backward passes about two; 0 (default) takes J at every step.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
 
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
-                 clamp_to_limits: bool = True, method: str = "gradient"):
+                 clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
             raise ValueError(f"Expected method 'gradient' or 'newton'; got {method!r}")
+        if not (math.isfinite(jacobian_tol) and jacobian_tol >= 0):
+            raise ValueError(f"Expected jacobian_tol >= 0 (rad); got {jacobian_tol}")
+        if jacobian_tol > 0 and method != "newton":
+            raise ValueError(f"Expected jacobian_tol only with method='newton'; got method={method!r}")
         self.method = method
+        self.jacobian_tol = jacobian_tol
         self.model = model
         self.params = params
         self.gradient_space = params.gradient_space if gradient_space is None else gradient_space
@@ -76,6 +86,8 @@ class ActiveInferenceAgent:
         self.sigma_v: torch.Tensor | None = None
         self.adapted: torch.Tensor | None = None
         self.failed: torch.Tensor | None = None
+        self._jac: torch.Tensor | None = None
+        self._jac_at: torch.Tensor | None = None
         self.messages: list[str] = []
         self.steps = 0
 
@@ -97,6 +109,7 @@ class ActiveInferenceAgent:
         self.sigma_v = torch.full((batch,), self.params.sigma_v, dtype=mu0.dtype, device=mu0.device)
         self.adapted = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
         self.failed = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
+        self._jac, self._jac_at = None, None
         self.messages = []
         self.steps = 0
 
@@ -117,11 +130,13 @@ class ActiveInferenceAgent:
         if rows is None or rows.numel() > 0:
             mu, a, x, goal = live(self.mu), live(self.a), live(x_all), live(self.goal)
             with eval_mode(self.model):
-                if self.method == "newton":
+                reuse = self.method == "newton" and self.jacobian_tol > 0
+                if self.method == "newton" and not reuse:
                     g, jac = jacobian_forward(self.model, mu)
                     g = g.reshape(x.shape)
                 else:
                     leaf, g = predict_with_graph(self.model, mu)
+                    jac = self._metric_jacobian(mu, rows) if reuse else None
                 if t == 0:
                     check_prediction(g, x, name="observation")
                 e_v = prediction_error(x, g)
@@ -129,7 +144,11 @@ class ActiveInferenceAgent:
                 sigma, adapted = adapt_sigma_v(live(self.sigma_v), live(self.adapted), err, p.gamma,
                                                p.error_threshold)
                 with_attractor = goal is not None and p.beta > 0
-                if self.method == "newton":
+                if reuse:
+                    term = solve_metric(jac, perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor))
+                    attr = (solve_metric(jac, attractor_term(g, leaf, goal, p.beta, p.sigma_mu))
+                            if with_attractor else None)
+                elif self.method == "newton":
                     term = metric_solve(jac, e_v) / sigma[:, None]
                     attr = p.beta * metric_solve(jac, goal - g) / p.sigma_mu if with_attractor else None
                 else:
@@ -162,6 +181,19 @@ class ActiveInferenceAgent:
         return AgentStep(mu=self.mu.clone(), action=action, visual_error=visual_error, goal_error=goal_error,
                          failed=self.failed.clone())
 
+    def _metric_jacobian(self, mu: torch.Tensor, rows) -> torch.Tensor:
+        """The metric's J (b, P, n) for the live rows, taken afresh where stale (see jacobian_tol)."""
+        if self._jac is None:
+            self._jac, self._jac_at = jacobian_forward(self.model, mu)[1], mu.detach().clone()
+            return self._jac
+        ids = torch.arange(mu.shape[0], device=mu.device) if rows is None else rows
+        stale = (mu.detach() - self._jac_at[ids]).abs().amax(dim=1) > self.jacobian_tol
+        if bool(stale.any()):
+            self._jac, self._jac_at = self._jac.clone(), self._jac_at.clone()
+            self._jac[ids[stale]] = jacobian_forward(self.model, mu[stale])[1]
+            self._jac_at[ids[stale]] = mu[stale].detach()
+        return self._jac[ids]
+
     def keep(self, rows) -> None:
         """Go on with only the trials `rows` (indices into the current batch, in that order).
 
@@ -171,7 +203,7 @@ class ActiveInferenceAgent:
         if self.mu is None:
             raise RuntimeError("Expected reset(mu0) before keep(); got keep() on an agent that was never reset")
         rows = torch.as_tensor(rows, dtype=torch.long, device=self.mu.device)
-        for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed"):
+        for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed", "_jac", "_jac_at"):
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, value[rows])

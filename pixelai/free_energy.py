@@ -161,8 +161,17 @@ def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3) -> 
     Under the Laplace approximation J^T Sigma_v^-1 J is the precision of q(z); its inverse turns
     a gradient J^T r into a displacement in radians, the same in every direction.
     """
-    h = jac.transpose(1, 2) @ jac
     grad = (jac.transpose(1, 2) @ residual.flatten(1).unsqueeze(2)).squeeze(2)
+    return solve_metric(jac, grad, damping=damping)
+
+
+def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3) -> torch.Tensor:
+    """(J^T J + damping diag(J^T J) + eps)^-1 grad (B, n), for J (B, P, n) and a gradient grad (B, n).
+
+    `metric_solve` with the gradient given: e.g. an exact J^T r from a backward pass while the
+    metric comes from a Jacobian taken a little earlier (ActiveInferenceAgent's jacobian_tol).
+    """
+    h = jac.transpose(1, 2) @ jac
     diag = torch.diagonal(h, dim1=1, dim2=2)
     eps = 1e-9 * diag.amax(dim=1, keepdim=True).clamp_min(1e-12)
     lam = damping[:, None] if isinstance(damping, torch.Tensor) else damping

@@ -217,3 +217,44 @@ def test_action_damping_settles_the_arm_faster():
 def test_action_damping_is_validated():
     with pytest.raises(ValueError, match="action_damping"):
         InferenceParams(sigma_v=1.0, action_damping=-1.0)
+
+
+def _newton_run(model, world_model, jacobian_tol, steps=800, q0=Q0, goal=GOAL):
+    # no minimum command: its dead zone would stop the arm at a path-dependent point
+    params = InferenceParams(sigma_v=0.05, beta=2.0, k=1e-3, dt=0.05, action_damping=2.0, min_command=0.0)
+    agent = ActiveInferenceAgent(model, params, method="newton", jacobian_tol=jacobian_tol)
+    worlds = [IntegratorWorld(world_model) for _ in range(np.atleast_2d(q0).shape[0])]
+    return run_closed_loop(agent, worlds, q0, goal, steps, mu0=torch.as_tensor(np.atleast_2d(q0))), agent
+
+
+def test_jacobian_reuse_is_exact_for_a_linear_model():
+    full, _ = _newton_run(LinearModel(), LinearModel(), 0.0)
+    reused, _ = _newton_run(LinearModel(), LinearModel(), 0.05)
+    np.testing.assert_allclose(reused.mu, full.mu, atol=1e-9)
+    np.testing.assert_allclose(reused.q, full.q, atol=1e-9)
+
+
+def test_jacobian_reuse_keeps_the_fixed_point_and_saves_jacobians(monkeypatch):
+    import pixelai.agent
+    from .toy_models import SmoothModel
+
+    q0, goal = np.array([[0.2, 0.1], [0.0, -0.1]]), np.array([[0.3, 0.25], [0.15, 0.05]])
+    full, _ = _newton_run(SmoothModel(), SmoothModel(), 0.0, q0=q0, goal=goal)
+    rows = []
+    real = pixelai.agent.jacobian_forward
+    monkeypatch.setattr(pixelai.agent, "jacobian_forward", lambda model, mu: rows.append(len(mu)) or real(model, mu))
+    reused, agent = _newton_run(SmoothModel(), SmoothModel(), 0.02, q0=q0, goal=goal)
+    np.testing.assert_allclose(full.q[-1], goal, atol=2e-3)
+    np.testing.assert_allclose(reused.q[-1], full.q[-1], atol=1e-6)  # exact gradients: the same fixed point
+    np.testing.assert_allclose(reused.mu[-1], full.mu[-1], atol=1e-6)
+    assert not np.allclose(reused.mu[1:40], full.mu[1:40], atol=1e-6)  # but a different path: J was reused
+    assert 2 < sum(rows) < 0.05 * 800 * 2  # Jacobians of trial rows: a few, against 1600 without reuse
+    agent.keep([1])
+    assert agent._jac.shape[0] == 1 and agent._jac_at.shape == (1, 2)
+
+
+@pytest.mark.parametrize("kw", [dict(jacobian_tol=-0.1, method="newton"), dict(jacobian_tol=float("nan"), method="newton"),
+                                dict(jacobian_tol=0.01, method="gradient")])
+def test_jacobian_tol_is_validated(kw):
+    with pytest.raises(ValueError, match="jacobian_tol"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **kw)

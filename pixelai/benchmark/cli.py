@@ -30,6 +30,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--method", choices=["newton", "gradient"], default="newton",
                     help="belief and action updates: the project's Laplace-Newton steps (default) or the "
                          "paper's gradient steps (Algorithm 1)")
+    ap.add_argument("--jacobian-tol", type=float, default=0.0,
+                    help="action with --method newton: reuse a trial's Jacobian until its belief has moved "
+                         "this far (rad, max over joints); 0: a fresh Jacobian every step (default: %(default)s)")
     ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")
@@ -66,7 +69,7 @@ def config_from_args(args):
                            perception_steps=pick(args.perception_steps, "perception_steps", 5000),
                            action_steps=pick(args.action_steps, "action_steps", 1500),
                            early_exit=not args.no_early_exit, method=args.method,
-                           chunk=args.chunk, device=args.device, model_options=tuple(options))
+                           chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol, model_options=tuple(options))
 
 
 def run_from_args(args) -> int:

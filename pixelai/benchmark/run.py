@@ -40,6 +40,8 @@ class BenchmarkConfig:
 
     method: "newton" (the project's Laplace-Newton updates of perception and action, tens to
     hundreds of steps) or "gradient" (the paper's Algorithm 1, thousands of steps).
+    jacobian_tol: the action's Jacobian reuse with method "newton" (rad, ActiveInferenceAgent);
+    0 takes the Jacobian at every step.
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -54,6 +56,7 @@ class BenchmarkConfig:
     method: str = "newton"
     chunk: int = 100
     device: str = "cpu"
+    jacobian_tol: float = 0.0
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -64,6 +67,8 @@ class BenchmarkConfig:
             raise ValueError(f"Expected levels among (1, 2, 3); got {self.levels}")
         if self.method not in ("gradient", "newton"):
             raise ValueError(f"Expected method 'gradient' or 'newton'; got {self.method!r}")
+        if not self.jacobian_tol >= 0:
+            raise ValueError(f"Expected jacobian_tol >= 0 (rad); got {self.jacobian_tol}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -113,7 +118,8 @@ def _run_chunk(model, name, task, level, cfg, trials, rows, world):
                              method=cfg.method, device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
-                         device=cfg.device, method=cfg.method)
+                         device=cfg.device, method=cfg.method,
+                         jacobian_tol=cfg.jacobian_tol if cfg.method == "newton" else 0.0)
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))
