@@ -53,7 +53,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol: see ActiveInferenceAgent.
     Returns q and mu (B, 4) at the end, steps (B,), failed (B,), visual_error (T, B) (x - g(mu)),
-    joint_error (T, B) = ||q_t - q_goal|| and belief_error (T, B) = ||mu_t - q_goal|| in degrees (carried forward after a stop).
+    joint_error (T, B) = ||q_t - q_goal|| and belief_error (T, B) = ||mu_t - q_goal|| in degrees
+    (carried forward after a stop).
     """
     from renderers.nao_world import apply_velocity
 
