@@ -54,7 +54,10 @@ class ActiveInferenceAgent:
     method: "gradient" (the paper) or "newton" (an extension): both terms are premultiplied by
     the inverse Laplace precision (free_energy.metric_solve), so they are displacements in
     radians and every joint direction moves at the same rate; Sigma_v then sets the stiffness
-    (s^2) of the spring between q and mu and beta the rate (1/s) of the attractor.
+    (s^2) of the spring between q and mu and beta the rate (1/s) of the attractor. Each
+    displacement is limited to +-max_step rad per joint (the trust region of perceive's Newton
+    step): far from mu the linearisation says little, and an unbounded displacement along a
+    weakly seen direction drove the arm out of view (tests on the benchmark's level-1 trials).
     jacobian_tol (newton only, rad): the metric J^T J comes from a Jacobian reused until the
     trial's belief has moved more than this (max over joints) from where it was taken, while
     the gradients J^T e_v and J^T (rho - g) stay exact (backward passes on the step's single
@@ -65,7 +68,8 @@ class ActiveInferenceAgent:
     """
 
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
-                 clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0):
+                 clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
+                 max_step: float = 0.05):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -74,8 +78,11 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected jacobian_tol >= 0 (rad); got {jacobian_tol}")
         if jacobian_tol > 0 and method != "newton":
             raise ValueError(f"Expected jacobian_tol only with method='newton'; got method={method!r}")
+        if not (math.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"Expected max_step > 0 (rad); got {max_step}")
         self.method = method
         self.jacobian_tol = jacobian_tol
+        self.max_step = max_step
         self.model = model
         self.params = params
         self.gradient_space = params.gradient_space if gradient_space is None else gradient_space
@@ -144,13 +151,15 @@ class ActiveInferenceAgent:
                 sigma, adapted = adapt_sigma_v(live(self.sigma_v), live(self.adapted), err, p.gamma,
                                                p.error_threshold)
                 with_attractor = goal is not None and p.beta > 0
-                if reuse:
-                    term = solve_metric(jac, perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor))
-                    attr = (solve_metric(jac, attractor_term(g, leaf, goal, p.beta, p.sigma_mu))
-                            if with_attractor else None)
-                elif self.method == "newton":
-                    term = metric_solve(jac, e_v) / sigma[:, None]
-                    attr = p.beta * metric_solve(jac, goal - g) / p.sigma_mu if with_attractor else None
+                if self.method == "newton":
+                    if reuse:
+                        shift = solve_metric(jac, perception_term(g, leaf, e_v, 1.0, retain_graph=with_attractor))
+                        pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0)) if with_attractor else None
+                    else:
+                        shift = metric_solve(jac, e_v)
+                        pull = metric_solve(jac, goal - g) if with_attractor else None
+                    term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
+                    attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
                 else:
                     term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor)
                     attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu) if with_attractor else None

@@ -258,3 +258,20 @@ def test_jacobian_reuse_keeps_the_fixed_point_and_saves_jacobians(monkeypatch):
 def test_jacobian_tol_is_validated(kw):
     with pytest.raises(ValueError, match="jacobian_tol"):
         ActiveInferenceAgent(LinearModel(), PARAMS, **kw)
+
+
+@pytest.mark.parametrize("max_step", [0.05, 1.0])
+def test_newton_displacements_are_limited_to_the_trust_region(max_step):
+    model = LinearModel()
+    params = InferenceParams(sigma_v=1.0, k=1.0, beta=0.0, dt=0.1)
+    agent = ActiveInferenceAgent(model, params, method="newton", max_step=max_step)
+    mu0 = torch.tensor([[0.0, 0.0]], dtype=torch.float64)
+    agent.reset(mu0)
+    with torch.no_grad():
+        out = agent.step(model(torch.tensor([[0.3, -0.2]], dtype=torch.float64)))
+    shift = torch.tensor([[0.3, -0.2]], dtype=torch.float64).clamp(-max_step, max_step)  # Newton: exact for a linear g
+    tol = dict(rtol=3e-3, atol=1e-12)  # the Levenberg-Marquardt damping (1e-3) shortens the unclamped step
+    torch.testing.assert_close(out.mu, mu0 + params.dt * params.k * shift / params.sigma_v, **tol)
+    torch.testing.assert_close(agent.a, -params.dt * params.dt * shift / params.sigma_v, **tol)
+    with pytest.raises(ValueError, match="max_step"):
+        ActiveInferenceAgent(model, params, method="newton", max_step=0.0)
