@@ -57,7 +57,7 @@ class ActiveInferenceAgent:
     (s^2) of the spring between q and mu and beta the rate (1/s) of the attractor. Each
     displacement is limited to +-max_step rad per joint (the trust region of perceive's Newton
     step): far from mu the linearisation says little, and an unbounded displacement along a
-    weakly seen direction drove the arm out of view (tests on the benchmark's level-1 trials).
+    weakly seen direction drove the arm out of view (measured on the benchmark's level-1 trials, README).
     jacobian_tol (newton only, rad): the metric J^T J comes from a Jacobian reused until the
     trial's belief has moved more than this (max over joints) from where it was taken, while
     the gradients J^T e_v and J^T (rho - g) stay exact (backward passes on the step's single
