@@ -69,7 +69,8 @@ def config_from_args(args):
                            perception_steps=pick(args.perception_steps, "perception_steps", 5000),
                            action_steps=pick(args.action_steps, "action_steps", 1500),
                            early_exit=not args.no_early_exit, method=args.method,
-                           chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol, model_options=tuple(options))
+                           chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol,
+                           model_options=tuple(options))
 
 
 def run_from_args(args) -> int:
