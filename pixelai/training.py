@@ -1,7 +1,7 @@
 """Train the ConvDecoder with the paper's recipe; resumable, deterministic for a seed.
 
-Adam (lr 1e-4), lr x0.95 every 5000 steps, mini-batch 200, MSE, 10 % held out for testing; the
-checkpoint with the best test error is kept, and training stops once the test error has not
+Adam (lr 1e-4), lr x0.95 every 5000 steps, mini-batch 200, MSE, dropout 0.15 before the last
+layer, 10 % held out for testing; the checkpoint with the best test error is kept, and training stops once the test error has not
 improved for `patience` steps.
 """
 
@@ -35,6 +35,7 @@ class TrainConfig:
     patience: int = 3000
     seed: int = 0
     threads: int | None = None
+    dropout: float = 0.15
 
     def __post_init__(self):
         if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
@@ -43,12 +44,15 @@ class TrainConfig:
             raise ValueError(f"Expected test_fraction in (0, 1); got {self.test_fraction}")
         if not (self.max_steps > 0 and self.eval_every > 0 and self.patience > 0):
             raise ValueError(f"Expected positive max_steps, eval_every and patience; got {self}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"Expected dropout in [0, 1); got {self.dropout}")
 
 
 RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on other threads
 
 
 def _run_identity(config: dict) -> dict:
+    config = {"dropout": 0.15, **config}  # states written before dropout was a setting trained with 0.15
     return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
 
 
@@ -113,9 +117,10 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     torch.manual_seed(cfg.seed)
     if init is None:
         jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
-        model = ConvDecoder(jmin.numpy(), jmax.numpy()).to(device)
+        model = ConvDecoder(jmin.numpy(), jmax.numpy(), dropout=cfg.dropout).to(device)
     else:
         model = ConvDecoder.from_checkpoint(init).to(device)
+        model.conv_layers[8].p = cfg.dropout
     init = None if init is None else str(init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)

@@ -107,7 +107,6 @@ class ArmKinematics(torch.nn.Module):
                 raise ValueError(f"Expected a reference frame independent of {self.joint_names}; got {reference!r}")
             root = np.linalg.inv(ref)
         world, program, constants, skews, columns = self._compile(chain, targets, fixed, root)
-        self._program = tuple(program)
         self._outputs = tuple(world[chain.frame_to_idx[t]] for t in targets)
         fixed_frames = [w for w in self._outputs if isinstance(w, np.ndarray)]
         # Which rotation moves which output: rotation r (at step rotation_steps[r]) moves every
@@ -125,13 +124,18 @@ class ArmKinematics(torch.nn.Module):
             return torch.tensor(np.array(arrays, dtype=np.float64).reshape(shape))
 
         skew = np.array(skews, dtype=np.float64).reshape(-1, 4, 4)
+        # A rotation step's constant C and rotation R(q) are one local transform
+        # C R(q) = C + sin(q) C K + (1 - cos(q)) C K^2 (Rodrigues, K = [axis]x), made for all
+        # rotations at once; the other steps multiply by their constant alone.
+        pre = np.array([constants[c] if c is not None else np.eye(4) for _, c, r in program if r is not None])
+        pre = pre.reshape(-1, 4, 4)
+        self._program = tuple((parent, None if r is not None else c, r) for parent, c, r in program)
         self.register_buffer("constants", buffer(constants, (-1, 4, 4)))
+        self.register_buffer("local", torch.tensor(np.stack([pre, pre @ skew, pre @ skew @ skew], axis=1)))
         self.register_buffer("fixed_frames", buffer(fixed_frames, (-1, 4, 4)))
         self.register_buffer("skew", torch.tensor(skew))
-        self.register_buffer("skew2", torch.tensor(skew @ skew))
         self.register_buffer("columns", torch.tensor(columns, dtype=torch.long))
         self._in_order = columns == list(range(len(self.joint_names)))  # rotation r turns column r
-        self.register_buffer("eye", torch.eye(4, dtype=torch.float64))
         self.register_buffer("moves", torch.tensor(moves))
         self.float()
 
@@ -190,33 +194,49 @@ class ArmKinematics(torch.nn.Module):
     def _evaluate(self, mu: torch.Tensor):
         """The output frames (B, L + 1, 4, 4) and the frames right after each rotation (B, R, 4, 4)."""
         dtype = mu.dtype
-        constants = self.constants.to(dtype).unbind(0)
+        b = mu.shape[0]
+        constants = self.constants.to(dtype)
+        local = self.local.to(dtype)  # (R, 3, 4, 4): C, C K, C K^2
         angles = (mu if self._in_order else mu[:, self.columns])[:, :, None, None]  # (B, R, 1, 1)
-        # Rodrigues in homogeneous form: R = I + sin(q) K + (1 - cos(q)) K^2, K = [axis]_x.
-        rotations = torch.addcmul(torch.addcmul(self.eye.to(dtype), torch.sin(angles), self.skew.to(dtype)),
-                                  torch.cos(angles).neg_().add_(1), self.skew2.to(dtype)).unbind(1)
+        locals_ = torch.addcmul(torch.addcmul(local[:, 0], torch.sin(angles), local[:, 1]),
+                                torch.rsub(torch.cos(angles), 1), local[:, 2])  # (B, R, 4, 4)
         values = []
         for parent_slot, pre_slot, joint_slot in self._program:
-            t = values[parent_slot] if parent_slot is not None else None
-            if pre_slot is not None:
-                t = constants[pre_slot] if t is None else t @ constants[pre_slot]
             if joint_slot is not None:
-                t = rotations[joint_slot] if t is None else t @ rotations[joint_slot]
+                t = locals_[:, joint_slot]
+                if parent_slot is not None:
+                    t = torch.bmm(values[parent_slot], t)
+            else:  # a constant after a parent step: (B * 4, 4) rows times the constant
+                t = values[parent_slot].reshape(-1, 4).mm(constants[pre_slot]).view(b, 4, 4)
             values.append(t)
-        b = mu.shape[0]
         fixed = iter(self.fixed_frames.to(dtype))
         frames = [values[w[1]] if isinstance(w, tuple) else next(fixed).expand(b, 4, 4) for w in self._outputs]
         joints = [values[i] for i in self._rotation_steps]
         return torch.stack(frames, dim=1), (torch.stack(joints, dim=1) if joints else mu.new_empty(b, 0, 4, 4))
 
+    def _backward(self, frames: torch.Tensor, joints: torch.Tensor, grad_frames: torch.Tensor) -> torch.Tensor:
+        """d loss / d mu (B, n) from d loss / d frames, given `_evaluate`'s (frames, joints).
+
+        For a revolute joint with world axis w through the origin o of the frame it rotates,
+        every frame T after it changes as dT/dq = Omega T, Omega = [[w]x, -[w]x o; 0, 0], so
+        d loss / dq = <Omega, sum over the moved frames of G T^T> (G = d loss / dT).
+        """
+        dtype = frames.dtype
+        b = frames.shape[0]
+        products = torch.bmm(grad_frames.reshape(-1, 4, 4), frames.reshape(-1, 4, 4).transpose(1, 2))
+        moved = torch.matmul(self.moves.to(dtype), products.view(b, -1, 16)).view(b, -1, 4, 4)  # (B, R, 4, 4)
+        rot, origin = joints[..., :3, :3], joints[..., :3, 3:]
+        w = rot @ self.skew[:, :3, :3].to(dtype) @ rot.transpose(-1, -2)  # [axis in the reference]x
+        grad_r = (w * moved[..., :3, :3]).sum((-1, -2)) - ((w @ origin) * moved[..., :3, 3:]).sum((-1, -2))
+        if self._in_order:
+            return grad_r
+        grad_mu = grad_r.new_zeros(b, len(self.joint_names))
+        grad_mu[:, self.columns] = grad_r
+        return grad_mu
+
 
 class _ChainTransforms(torch.autograd.Function):
-    """Output frames of ArmKinematics with the analytic backward pass.
-
-    For a revolute joint with world axis w through the origin o of the frame it rotates, every
-    frame T after it changes as dT/dq = Omega T, Omega = [[w]x, -[w]x o; 0, 0], so
-    d loss / dq = <Omega, sum over the moved frames of G T^T> (G = d loss / dT).
-    """
+    """Output frames of ArmKinematics with the analytic backward pass (ArmKinematics._backward)."""
 
     @staticmethod
     def forward(ctx, mu, module: ArmKinematics):
@@ -228,15 +248,4 @@ class _ChainTransforms(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_frames):
         frames, joints = ctx.saved_tensors
-        module = ctx.module
-        dtype = frames.dtype
-        products = (grad_frames @ frames.transpose(-1, -2)).flatten(2)  # (B, F, 16)
-        moved = (module.moves.to(dtype) @ products).unflatten(-1, (4, 4))  # (B, R, 4, 4)
-        rot, origin = joints[..., :3, :3], joints[..., :3, 3:]
-        w = rot @ module.skew[:, :3, :3].to(dtype) @ rot.transpose(-1, -2)  # [axis in the reference]x
-        grad_r = (w * moved[..., :3, :3]).sum((-1, -2)) - ((w @ origin) * moved[..., :3, 3:]).sum((-1, -2))
-        if module._in_order:
-            return grad_r, None
-        grad_mu = grad_r.new_zeros(grad_r.shape[0], len(module.joint_names))
-        grad_mu[:, module.columns] = grad_r
-        return grad_mu, None
+        return ctx.module._backward(frames, joints, grad_frames), None

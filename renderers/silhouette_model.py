@@ -21,7 +21,7 @@ from pixelai.forward_model import ForwardModel
 from .arm_kinematics import ArmKinematics
 from .camera import CAMERA_LINK
 from .pinhole import PinholeCamera
-from .soft_silhouette import Capsules, Ellipsoids, SoftSilhouetteShader
+from .soft_silhouette import Capsules, Ellipsoids, SoftSilhouetteShader, _Inputs, shade_backward, shade_forward
 from .urdf_geometry import ArmGeometry, read_geometry
 
 
@@ -96,17 +96,27 @@ class SilhouetteModel(ForwardModel):
 
     def primitives(self, links: torch.Tensor) -> tuple[Capsules, Ellipsoids]:
         """The solids in the camera frame, from link poses (B, L, 4, 4) in the camera frame."""
-        dtype = links.dtype
-        start, axis, to_unit, eye = _PlaceSolids.apply(links, self)
+        return self._solids(*_PlaceSolids.apply(links, self), links.dtype)
+
+    def _solids(self, start, axis, to_unit, eye, dtype) -> tuple[Capsules, Ellipsoids]:
         return (Capsules(start, axis, self.capsule_radius.to(dtype)),
                 Ellipsoids(to_unit, eye, self.ellipsoid_axes.to(dtype)))
 
     def _render(self, mu: torch.Tensor, *, coverage: bool) -> torch.Tensor:
-        capsules, ellipsoids = self.primitives(self.kinematics(mu).links)
-        shade = self.shader.coverage if coverage else self.shader
-        image = shade(capsules, ellipsoids, self.camera.rays, pixel_angle=self.camera.pixel_angle,
-                      near=self.camera.near)
-        return image[:, None]
+        if type(self.kinematics).forward is ArmKinematics.forward and \
+                type(self.shader).forward is SoftSilhouetteShader.forward:
+            image = _Render.apply(mu, self, coverage)  # the three parts' kernels in one autograd node
+        else:
+            capsules, ellipsoids = self.primitives(self.kinematics(mu).links)
+            shade = self.shader.coverage if coverage else self.shader
+            image = shade(capsules, ellipsoids, self.camera.rays, pixel_angle=self.camera.pixel_angle,
+                          near=self.camera.near)
+        return image.view(mu.shape[0], 1, *self.image_shape)
+
+    def _shader_inputs(self, solids, coverage: bool):
+        s = self.shader.settings
+        grey = (0.0, 1.0) if coverage else (s.background, s.arm)
+        return self.shader.prepare(*solids, self.camera.rays, self.camera.pixel_angle, self.camera.near, *grey)
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
         return self._render(mu, coverage=False)
@@ -116,34 +126,71 @@ class SilhouetteModel(ForwardModel):
         return self._render(self.check_mu(mu), coverage=True)
 
 
-class _PlaceSolids(torch.autograd.Function):
+def _place(links: torch.Tensor, model: SilhouetteModel):
     """Capsules (start, axis) and ellipsoids (to_unit, eye) in the camera frame from the link
-    poses (B, L, 4, 4), with the backward pass written out (a few small products)."""
+    poses (B, L, 4, 4), and what _place_backward needs."""
+    dtype = links.dtype
+    top = links[:, :, :3]  # (B, L, 3, 4)
+    points = model.capsule_points.to(dtype)
+    pts = top.index_select(1, model.capsule_links) @ points  # (B, K, 3, 2)
+    pose = top.index_select(1, model.ellipsoid_links)  # (B, E, 3, 4)
+    w = model.ellipsoid_to_unit.to(dtype)
+    to_unit = w @ pose[..., :3].transpose(-1, -2)
+    origin = pose[..., 3:]
+    eye = -(to_unit @ origin)[..., 0] - model.ellipsoid_offset.to(dtype)
+    return (pts[..., 0], pts[..., 1], to_unit, eye), (points, w, to_unit, origin)
+
+
+def _place_backward(grads, saved, model: SilhouetteModel, shape) -> torch.Tensor:
+    """d loss / d links (B, L, 4, 4) from the gradients of (start, axis, to_unit, eye)."""
+    g_start, g_axis, g_to_unit, g_eye = grads
+    points, w, to_unit, origin = saved
+    grad = g_start.new_zeros(shape)
+    top = grad[:, :, :3]
+    top.index_add_(1, model.capsule_links, torch.stack([g_start, g_axis], dim=-1) @ points.transpose(-1, -2))
+    # eye = -to_unit o - offset, to_unit = W R^T.
+    g_m = g_to_unit - g_eye[..., None] @ origin.transpose(-1, -2)
+    g_o = -(to_unit.transpose(-1, -2) @ g_eye[..., None])
+    top.index_add_(1, model.ellipsoid_links, torch.cat([g_m.transpose(-1, -2) @ w, g_o], dim=-1))
+    return grad
+
+
+class _PlaceSolids(torch.autograd.Function):
+    """The solids in the camera frame from the link poses, with the backward pass written out
+    (a few small products)."""
 
     @staticmethod
     def forward(ctx, links, model: SilhouetteModel):
-        dtype = links.dtype
-        top = links[:, :, :3]  # (B, L, 3, 4)
-        points = model.capsule_points.to(dtype)
-        pts = top.index_select(1, model.capsule_links) @ points  # (B, K, 3, 2)
-        pose = top.index_select(1, model.ellipsoid_links)  # (B, E, 3, 4)
-        w = model.ellipsoid_to_unit.to(dtype)
-        to_unit = w @ pose[..., :3].transpose(-1, -2)
-        origin = pose[..., 3:]
-        eye = -(to_unit @ origin)[..., 0] - model.ellipsoid_offset.to(dtype)
-        ctx.save_for_backward(points, w, to_unit, origin)
+        solids, saved = _place(links, model)
+        ctx.save_for_backward(*saved)
         ctx.model, ctx.shape = model, links.shape
-        return pts[..., 0], pts[..., 1], to_unit, eye
+        return solids
 
     @staticmethod
-    def backward(ctx, g_start, g_axis, g_to_unit, g_eye):
-        points, w, to_unit, origin = ctx.saved_tensors
+    def backward(ctx, *grads):
+        return _place_backward(grads, ctx.saved_tensors, ctx.model, ctx.shape), None
+
+
+class _Render(torch.autograd.Function):
+    """mu (B, n) -> image (B, P): ArmKinematics, the placement of the solids and the shader's
+    kernel in one node, their backward passes chained (one autograd node instead of three,
+    which is most of the cost of a call at batch 1)."""
+
+    @staticmethod
+    def forward(ctx, mu, model: SilhouetteModel, coverage: bool):
+        frames, joints = model.kinematics._evaluate(mu)
+        solids, placed = _place(frames[:, :-1], model)
+        x, layouts, k = model._shader_inputs(model._solids(*solids, mu.dtype), coverage)
+        image, planes = shade_forward(x, layouts, k, keep=ctx.needs_input_grad[0])
+        ctx.save_for_backward(frames, joints, *placed, *x)
+        ctx.model, ctx.layouts, ctx.constants, ctx.planes = model, layouts, k, planes
+        return image
+
+    @staticmethod
+    def backward(ctx, grad_image):
+        frames, joints, *rest = ctx.saved_tensors
         model = ctx.model
-        grad = g_start.new_zeros(ctx.shape)
-        top = grad[:, :, :3]
-        top.index_add_(1, model.capsule_links, torch.stack([g_start, g_axis], dim=-1) @ points.transpose(-1, -2))
-        # eye = -to_unit o - offset, to_unit = W R^T.
-        g_m = g_to_unit - g_eye[..., None] @ origin.transpose(-1, -2)
-        g_o = -(to_unit.transpose(-1, -2) @ g_eye[..., None])
-        top.index_add_(1, model.ellipsoid_links, torch.cat([g_m.transpose(-1, -2) @ w, g_o], dim=-1))
-        return grad, None
+        grads = shade_backward(grad_image, _Inputs(*rest[4:]), ctx.layouts, ctx.constants, ctx.planes)
+        ctx.planes = None
+        grad_frames = _place_backward(grads, rest[:4], model, frames.shape)  # zero for the camera frame
+        return model.kinematics._backward(frames, joints, grad_frames), None, None

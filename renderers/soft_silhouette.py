@@ -150,14 +150,22 @@ class _Tiles(NamedTuple):
     d: (3, P') unit directions in tiled order (a tile cut by the image's edge repeats its first
     ray in its spare slots); centre: (3, T) unit centre rays; spread: (1, T) the largest chord
     |d - centre| over a tile's rays; slot: (P,) where each pixel of the image sits in tiled
-    order; size: S.
+    order, or None when one tile is the whole image (then the order is the image's); size: S.
     """
 
     d: torch.Tensor
     centre: torch.Tensor
     spread: torch.Tensor
-    slot: torch.Tensor
+    slot: torch.Tensor | None
     size: int
+
+
+class _Layouts(NamedTuple):
+    """The rays in culling tiles (chunks of _CULL_FROM images or more) and as one tile of the
+    whole image in its own order (smaller chunks, computed densely: no reordering)."""
+
+    tiled: _Tiles
+    whole: _Tiles
 
 
 def _make_tiles(rays: torch.Tensor, size: int, dtype: torch.dtype) -> _Tiles:
@@ -178,7 +186,7 @@ def _make_tiles(rays: torch.Tensor, size: int, dtype: torch.dtype) -> _Tiles:
     centre = centre / centre.norm(dim=-1, keepdim=True)
     spread = (per_tile - centre[..., None]).norm(dim=1).amax(-1)
     return _Tiles(per_tile.transpose(0, 1).reshape(3, -1).to(dtype).contiguous(), centre.T.to(dtype).contiguous(),
-                  spread.to(dtype)[None], slot.to(rays.device), th * tw)
+                  spread.to(dtype)[None], None if (th, tw) == (h, w) else slot.to(rays.device), th * tw)
 
 
 class _Inputs(NamedTuple):
@@ -308,12 +316,12 @@ class _Selection:
             return v[:, None].expand(self.n, self.j, -1).reshape(self.n * self.j, self.t * self.s)
         return v.view(-1, self.s)[self.slots]
 
-    def add_per_slot(self, out: torch.Tensor, values: torch.Tensor) -> None:
-        """out (n, P') += the rows' values summed over primitives."""
+    def keep(self, coverage: torch.Tensor) -> torch.Tensor:
+        """prod over primitives of (1 - coverage) per slot, (n, P'), from the rows' coverages."""
         if self.index is None:
-            out.add_(values.view(self.n, self.j, self.t * self.s).sum(1))
-        else:
-            out.view(-1, self.s).index_add_(0, self.slots, values)
+            return torch.rsub(coverage, 1).view(self.n, self.j, self.t * self.s).prod(1)
+        log_keep = coverage.new_zeros(self.n * self.t, self.s).index_add_(0, self.slots, torch.log1p(-coverage))
+        return log_keep.exp_().view(self.n, self.t * self.s)
 
     def to_dense(self, values: torch.Tensor) -> torch.Tensor:
         """(rows, slots) or (rows, 3, slots) -> (n, J, P') or (n, J, 3, P'), zero where culled."""
@@ -397,24 +405,25 @@ def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> d
     return q
 
 
-def _planes(x: _Inputs, tiles: _Tiles, k: _Constants) -> dict:
-    """The logits of n images on the tiles each primitive may reach, and 1 - coverage
-    keep_all (n, P') per slot: 1 - prod (1 - c_k) = 1 - exp(sum log(1 - sigmoid(z_k))).
+def _planes(x: _Inputs, layouts: _Layouts, k: _Constants) -> dict:
+    """The logits of n images on the tiles each primitive may reach, their layout `tiles`,
+    and 1 - coverage keep_all (n, P') per slot: 1 - coverage = prod_k (1 - sigmoid(z_k)).
 
     From _CULL_FROM images on, a primitive is skipped on a tile where a bound proves every
     logit clamped at -_MAX_LOGIT (coverage < 1e-17), so the image is the same either way.
     """
     cull = x.p0.shape[0] >= _CULL_FROM
+    tiles = layouts.tiled if cull else layouts.whole
     cap, ell = _capsule_planes(x, tiles, k, cull), _ellipsoid_planes(x, tiles, k, cull)
-    log_keep = x.p0.new_zeros(x.p0.shape[0], tiles.d.shape[1])
     for q in (cap, ell):
         q["sigmoid"] = torch.sigmoid(q["z"])
-        q["sel"].add_per_slot(log_keep, torch.log1p(-q["sigmoid"]))
-    return dict(cap=cap, ell=ell, keep_all=log_keep.exp_())
+    return dict(cap=cap, ell=ell, tiles=tiles,
+                keep_all=cap["sel"].keep(cap["sigmoid"]).mul_(ell["sel"].keep(ell["sigmoid"])))
 
 
 def _image(keep_all: torch.Tensor, tiles: _Tiles, k: _Constants) -> torch.Tensor:
-    return (1 - keep_all[:, tiles.slot]).mul_(k.arm - k.background).add_(k.background)
+    image = keep_all if tiles.slot is None else keep_all[:, tiles.slot]
+    return torch.rsub(image, 1).mul_(k.arm - k.background).add_(k.background)
 
 
 def _capsule_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
@@ -436,24 +445,57 @@ def _ellipsoid_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Con
     sel = q["sel"]
     g_se, g_te = _logits_backward(sel.per_slot(g_slot) * q["sigmoid"], q, k)
     te, du, metric, pc, dd, h, o = q["t"], q["du"], q["metric"], q["pc"], q["dd"], q["h"], q["o"]
-    g_du2 = g_se * metric * 0.5 / (du * du * du)
-    g_m2 = g_se * (1 - 1 / du) * 0.5 / metric
-    g_pc = torch.addcmul(g_du2[:, None], g_m2[:, None], q["axes2"]).mul_(pc).mul_(2)  # (rows, 3, slots)
+    # sd = metric (1 - 1 / du), du^2 = |pc|^2, metric^2 = |diag(axes) pc|^2; g_du2 and g_m2 are
+    # twice d loss / d du^2 and d loss / d metric^2, so d loss / d pc = pc (g_du2 + g_m2 axes^2).
+    g_du2 = (g_se * metric).div_(du * du * du)
+    g_m2 = (g_se - g_se / du).div_(metric)
+    g_pc = torch.addcmul(g_du2[:, None], g_m2[:, None], q["axes2"]).mul_(pc)  # (rows, 3, slots)
     r = (g_te + (g_pc * dd).sum(1)).div_(h)[:, None]  # d loss / d t over h
-    g_dd = (te[:, None] * g_pc).sub_(r * o).sub_(2 * r * te[:, None] * dd)
+    te = te[:, None]
+    g_dd = torch.addcmul(te * g_pc, r * te, dd, value=-2).sub_(r * o)
     grad_m = sel.to_dense(g_dd) @ tiles.d.T  # (n, E, 3, 3)
     grad_eye = sel.sum_per_pair((g_pc - r * dd).sum(-1)).view_as(x.eye)
     return grad_m, grad_eye
 
 
-def _chunk_backward(grad_image: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
+def _chunk_backward(grad_image: torch.Tensor, x: _Inputs, k: _Constants, q: dict):
     """Gradients of the loss with respect to p0, u, m and eye of n images, given their planes
     q from _planes."""
     # d image / d z_k = (arm - background) keep_all sigmoid(z_k), per slot.
-    g_slot = grad_image.new_zeros(q["keep_all"].shape)
-    g_slot[:, tiles.slot] = grad_image
-    g_slot.mul_(q["keep_all"]).mul_(k.arm - k.background)
+    tiles = q["tiles"]
+    if tiles.slot is None:
+        g_slot = grad_image * q["keep_all"]
+    else:
+        g_slot = grad_image.new_zeros(q["keep_all"].shape)
+        g_slot[:, tiles.slot] = grad_image
+        g_slot.mul_(q["keep_all"])
+    g_slot.mul_(k.arm - k.background)
     return (*_capsule_backward(g_slot, x, tiles, k, q["cap"]), *_ellipsoid_backward(g_slot, x, tiles, k, q["ell"]))
+
+
+def shade_forward(x: _Inputs, layouts: _Layouts, k: _Constants, keep: bool) -> tuple[torch.Tensor, list]:
+    """Intensity (B, P) of the solids x, and (if `keep` and not k.recompute) the per-pixel
+    planes of each chunk of k.chunk images for shade_backward."""
+    images, planes = [], []
+    b = x.p0.shape[0]
+    for i in range(0, max(b, 1), k.chunk):  # an empty batch makes one empty chunk
+        q = _planes(x if b <= k.chunk else x.rows(slice(i, i + k.chunk)), layouts, k)
+        images.append(_image(q["keep_all"], q["tiles"], k))
+        if keep and not k.recompute:
+            planes.append(q)
+    return (images[0] if len(images) == 1 else torch.cat(images)), planes
+
+
+def shade_backward(grad_image: torch.Tensor, x: _Inputs, layouts: _Layouts, k: _Constants, planes: list):
+    """Gradients (p0, u, m, eye) of the loss from d loss / d intensity (B, P), with the planes
+    kept by shade_forward (or, if none were kept, recomputed chunk by chunk)."""
+    parts = []
+    b = x.p0.shape[0]
+    for j, i in enumerate(range(0, max(b, 1), k.chunk)):
+        xi = x if b <= k.chunk else x.rows(slice(i, i + k.chunk))
+        q = planes[j] if planes else _planes(xi, layouts, k)
+        parts.append(_chunk_backward(grad_image[i:i + k.chunk], xi, k, q))
+    return parts[0] if len(parts) == 1 else [torch.cat(p) for p in zip(*parts)]
 
 
 class _SoftSilhouette(torch.autograd.Function):
@@ -466,30 +508,17 @@ class _SoftSilhouette(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, p0, u, m, eye, radius, axes2, tiles: _Tiles, k: _Constants):
+    def forward(ctx, p0, u, m, eye, radius, axes2, layouts: _Layouts, k: _Constants):
         x = _Inputs(p0, u, m, eye, radius, axes2)
         ctx.save_for_backward(*x)
-        ctx.tiles, ctx.constants = tiles, k
-        keep = any(ctx.needs_input_grad) and not k.recompute
-        images, ctx.planes = [], []
-        for i in range(0, max(p0.shape[0], 1), k.chunk):  # an empty batch makes one empty chunk
-            q = _planes(x if p0.shape[0] <= k.chunk else x.rows(slice(i, i + k.chunk)), tiles, k)
-            images.append(_image(q["keep_all"], tiles, k))
-            if keep:
-                ctx.planes.append(q)
-        return images[0] if len(images) == 1 else torch.cat(images)
+        ctx.layouts, ctx.constants = layouts, k
+        image, ctx.planes = shade_forward(x, layouts, k, keep=any(ctx.needs_input_grad))
+        return image
 
     @staticmethod
     def backward(ctx, grad_image):
-        x = _Inputs(*ctx.saved_tensors)
-        tiles, k = ctx.tiles, ctx.constants
-        parts = []
-        for j, i in enumerate(range(0, max(x.p0.shape[0], 1), k.chunk)):
-            xi = x if x.p0.shape[0] <= k.chunk else x.rows(slice(i, i + k.chunk))
-            q = ctx.planes[j] if ctx.planes else _planes(xi, tiles, k)
-            parts.append(_chunk_backward(grad_image[i:i + k.chunk], xi, tiles, k, q))
+        grads = shade_backward(grad_image, _Inputs(*ctx.saved_tensors), ctx.layouts, ctx.constants, ctx.planes)
         ctx.planes = None
-        grads = parts[0] if len(parts) == 1 else [torch.cat(p) for p in zip(*parts)]
         return (*grads, None, None, None, None)
 
 
@@ -506,22 +535,25 @@ class SoftSilhouetteShader(torch.nn.Module):
     def __init__(self, settings: ShaderSettings | None = None):
         super().__init__()
         self.settings = settings or ShaderSettings()
-        self._tiles = None  # (key of the rays, their _Tiles), reused between calls
+        self._layouts = None  # (key of the rays, their _Layouts), reused between calls
 
     def set_sharpness(self, sharpness: float) -> None:
         """Change the sharpness (e.g. from a SharpnessSchedule)."""
         self.settings = replace(self.settings, sharpness=float(sharpness))
 
-    def _ray_tiles(self, rays: torch.Tensor, dtype: torch.dtype) -> _Tiles:
+    def _ray_layouts(self, rays: torch.Tensor, dtype: torch.dtype) -> _Layouts:
         if rays.ndim != 3 or rays.shape[-1] != 3:
             raise ValueError(f"Expected rays of shape (H, W, 3); got {tuple(rays.shape)}")
         key = (rays.data_ptr(), rays._version, rays.shape, rays.device, dtype, self.settings.tile_size)
-        if self._tiles is None or self._tiles[0] != key:
-            self._tiles = (key, _make_tiles(rays, self.settings.tile_size, dtype))
-        return self._tiles[1]
+        if self._layouts is None or self._layouts[0] != key:
+            layouts = _Layouts(_make_tiles(rays, self.settings.tile_size, dtype),
+                               _make_tiles(rays, max(rays.shape[:2]), dtype))
+            self._layouts = (key, layouts)
+        return self._layouts[1]
 
-    def _shade(self, capsules: Capsules, ellipsoids: Ellipsoids, rays: torch.Tensor, pixel_angle: float,
-               near: float, background: float, arm: float) -> torch.Tensor:
+    def prepare(self, capsules: Capsules, ellipsoids: Ellipsoids, rays: torch.Tensor, pixel_angle: float,
+                near: float, background: float, arm: float) -> tuple[_Inputs, _Layouts, _Constants]:
+        """Validated kernel inputs of one call (for shade_forward / shade_backward)."""
         p0, u, radius = capsules
         m, eye, axes = ellipsoids
         if p0.ndim != 3 or p0.shape[-1] != 3 or u.shape != p0.shape or radius.shape != p0.shape[1:2]:
@@ -531,12 +563,16 @@ class SoftSilhouetteShader(torch.nn.Module):
         if m.shape != (b, e, 3, 3) or eye.shape != (b, e, 3) or axes.shape != (e, 3):
             raise ValueError("Expected ellipsoids with to_unit (B, E, 3, 3), eye (B, E, 3), semi_axes (E, 3); got "
                              f"{tuple(m.shape)}, {tuple(eye.shape)}, {tuple(axes.shape)}")
-        tiles = self._ray_tiles(rays, p0.dtype)
         s = self.settings
         k = _Constants(s.sharpness / pixel_angle, float(near), s.depth_softness, background, arm, s.batch_chunk,
                        s.recompute)
-        image = _SoftSilhouette.apply(p0, u, m, eye, radius, axes.square(), tiles, k)
-        return image.reshape(b, *rays.shape[:2])
+        return _Inputs(p0, u, m, eye, radius, axes.square()), self._ray_layouts(rays, p0.dtype), k
+
+    def _shade(self, capsules: Capsules, ellipsoids: Ellipsoids, rays: torch.Tensor, pixel_angle: float,
+               near: float, background: float, arm: float) -> torch.Tensor:
+        x, layouts, k = self.prepare(capsules, ellipsoids, rays, pixel_angle, near, background, arm)
+        image = _SoftSilhouette.apply(*x, layouts, k)
+        return image.reshape(x.p0.shape[0], *rays.shape[:2])
 
     def coverage(self, capsules: Capsules, ellipsoids: Ellipsoids, rays: torch.Tensor, *,
                  pixel_angle: float, near: float) -> torch.Tensor:

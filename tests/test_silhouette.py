@@ -361,7 +361,7 @@ def test_tile_culling_changes_nothing():
     m = SilhouetteModel().double()
     mu = torch.tensor(poses)
     caps, ells = m.primitives(m.kinematics(mu).links)
-    tiles = m.shader._ray_tiles(m.camera.rays, torch.float64)
+    tiles = m.shader._ray_layouts(m.camera.rays, torch.float64).tiled
     s = m.shader.settings
     k = soft_silhouette._Constants(s.sharpness / m.camera.pixel_angle, m.camera.near, s.depth_softness,
                                    s.background, s.arm, s.batch_chunk, s.recompute)
@@ -383,6 +383,29 @@ def test_model_gradcheck_float64():
         m = small_model(**settings)
         mu = torch.tensor(gaussian_poses(2, 5), requires_grad=True)
         assert torch.autograd.gradcheck(m, (mu,), eps=1e-6, atol=1e-7, rtol=1e-4)
+
+
+def test_one_node_render_equals_the_composed_parts():
+    """The model renders through its parts' kernels in one autograd node; a subclassed part
+    (here a shader that overrides forward) takes the composed path. Same image and gradient."""
+
+    class ComposedShader(SoftSilhouetteShader):
+        def forward(self, *args, **kwargs):
+            return super().forward(*args, **kwargs)
+
+    fused = small_model(sharpness=2.0)
+    composed = SilhouetteModel(camera=fused.camera, shader=ComposedShader(fused.shader.settings)).double()
+    target = torch.rand(3, 1, 12, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    out = []
+    for m in (fused, composed):
+        mu = torch.tensor(gaussian_poses(3, 8), requires_grad=True)
+        image = m(mu)
+        ((image - target) ** 2).sum().backward()
+        out.append((image.detach(), mu.grad, image.grad_fn.next_functions[0][0].name()))  # under the view
+    assert "Render" in out[0][2] and "Render" not in out[1][2]
+    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-12)
+    assert torch.allclose(out[0][1], out[1][1], rtol=1e-10, atol=1e-10)
+    assert out[0][1].abs().max() > 1e-3
 
 
 def test_image_error_gradient_matches_central_differences():
