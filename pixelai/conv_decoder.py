@@ -65,6 +65,47 @@ class ConvDecoder(ForwardModel):
         h = self.ff_layers(x).view(-1, 16, 7, 10)
         return self.conv_layers(h).to(mu.dtype)
 
+    def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """g(mu) (B, P) and the exact dg/dmu (B, P, n) (P = 56 * 80), for the Newton updates.
+
+        One pass that carries the n tangents d h / d mu_j beside the activations h through every
+        layer (forward-mode differentiation written out: the linear layers without their bias,
+        ReLU and sigmoid by their derivative at h), about twice as fast as torch's forward AD on
+        this network. Eval mode only (dropout is the identity there).
+        """
+        if self.training:
+            raise ValueError("Expected the decoder in eval mode for jacobian(); got training mode (call .eval())")
+        mu = self.check_mu(mu)
+        b, n = mu.shape
+        with torch.no_grad():
+            h = self.normalize(mu).to(self.joint_min.dtype)
+            t = torch.diag_embed(self.input_scale.expand(b, n)).reshape(b * n, n)  # rows: (trial, joint)
+
+            def chain(factor):  # d h' = factor * d h, factor (B, ...) shared by a trial's n tangents
+                return (t.view(b, n, *factor.shape[1:]) * factor[:, None]).view_as(t)
+
+            for layer in (*self.ff_layers, None, *self.conv_layers):
+                if layer is None:
+                    h, t = h.view(-1, 16, 7, 10), t.view(-1, 16, 7, 10)
+                elif isinstance(layer, nn.Linear):
+                    h, t = layer(h), nn.functional.linear(t, layer.weight)
+                elif isinstance(layer, nn.ConvTranspose2d):
+                    h = layer(h)
+                    t = nn.functional.conv_transpose2d(t, layer.weight, None, layer.stride, layer.padding,
+                                                       layer.output_padding, layer.groups, layer.dilation)
+                elif isinstance(layer, nn.Conv2d):
+                    h, t = layer(h), nn.functional.conv2d(t, layer.weight, None, layer.stride, layer.padding,
+                                                          layer.dilation, layer.groups)
+                elif isinstance(layer, nn.ReLU):
+                    t = chain(h > 0)
+                    h = layer(h)
+                elif isinstance(layer, nn.Sigmoid):
+                    h = layer(h)
+                    t = chain(h * (1 - h))
+                elif not isinstance(layer, nn.Dropout):
+                    raise TypeError(f"Expected the decoder's layer types; got {type(layer).__name__}")
+        return h.flatten(1).to(mu.dtype), t.view(b, n, -1).transpose(1, 2).to(mu.dtype)
+
     # -- checkpoints ---------------------------------------------------------------------------
     def save(self, path, **metadata) -> Path:
         """Write a checkpoint (state_dict + metadata) atomically; extra keyword metadata is stored."""

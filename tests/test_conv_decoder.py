@@ -42,6 +42,29 @@ def test_gradient_is_in_radians():
     assert np.allclose(g[0].numpy(), fd, rtol=1e-5, atol=1e-8)
 
 
+def test_jacobian_is_exact():
+    """The hand-written forward-mode pass equals torch's forward AD and central differences."""
+    import torch.autograd.forward_ad as fwAD
+
+    from pixelai.free_energy import jacobian_forward
+
+    m = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT).double().eval()
+    mu = torch.tensor([[0.54, 0.0, 0.13, -0.70], [0.3, 0.2, -0.2, -0.9]], dtype=torch.float64)
+    g, jac = m.jacobian(mu)
+    assert g.shape == (2, 56 * 80) and jac.shape == (2, 56 * 80, 4)
+    assert torch.allclose(g, m(mu).flatten(1), rtol=0, atol=1e-14)
+    h = 1e-6
+    fd = torch.stack([(m(mu + h * e) - m(mu - h * e)).flatten(1) / (2 * h) for e in torch.eye(4, dtype=mu.dtype)], -1)
+    assert torch.allclose(jac, fd, rtol=1e-6, atol=1e-9)
+    with fwAD.dual_level():
+        _, tangent = fwAD.unpack_dual(m(fwAD.make_dual(mu, torch.tensor([[0.0, 1, 0, 0]] * 2, dtype=mu.dtype))))
+    assert torch.allclose(jac[..., 1], tangent.flatten(1), rtol=1e-10, atol=1e-12)
+    assert jac.abs().max() > 1.0
+    assert torch.equal(jacobian_forward(m, mu)[1], jac)  # the engine asks the model for it
+    with pytest.raises(ValueError, match="eval mode"):
+        m.train().jacobian(mu)
+
+
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(1)
     m = ConvDecoder(JMIN, JMAX).eval()
