@@ -158,3 +158,19 @@ def test_regression_action_success(reduced_run, key):
     res = reduced_run[2]["results"][key[0]]["action"][key[1]]
     assert res["failed"] == 0
     assert res["success_rate"] >= ACTION_MIN_SUCCESS[key], res["goal_error_deg"]
+
+
+def test_perception_error_breakdown_known_answer(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from perception_error_breakdown import breakdown
+
+    truth = np.zeros((4, 4))
+    # core 0: both tests off by +2 deg on joint 0 (a bias); core 1: -0.5 and +0.5 deg (a spread).
+    mu = np.radians([[2, 0, 0, 0], [2, 0, 0, 0], [-0.5, 0, 0, 0], [0.5, 0, 0, 0]])
+    out = breakdown(np.array([0, 0, 1, 1]), mu, truth)
+    assert out["all_joints_within_1deg"] == 0.5 and out["within_1deg"]["LShoulderPitch"] == 0.5
+    assert out["mean_abs_core_bias_deg"]["LShoulderPitch"] == 1.0  # (2 + 0) / 2
+    assert out["mean_within_core_std_deg"]["LShoulderPitch"] == 0.25  # (0 + 0.5) / 2
+    assert out["mae_deg"]["LShoulderPitch"] == 1.25 and out["cores"] == 2
