@@ -73,6 +73,8 @@ def test_config_is_validated():
         BenchmarkConfig(tasks=("dance",))
     with pytest.raises(ValueError, match="levels"):
         BenchmarkConfig(levels=(4,))
+    with pytest.raises(ValueError, match="only with method 'newton'"):
+        BenchmarkConfig(method="gradient", jacobian_tol=0.01)
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 

@@ -69,6 +69,9 @@ class BenchmarkConfig:
             raise ValueError(f"Expected method 'gradient' or 'newton'; got {self.method!r}")
         if not self.jacobian_tol >= 0:
             raise ValueError(f"Expected jacobian_tol >= 0 (rad); got {self.jacobian_tol}")
+        if self.jacobian_tol > 0 and self.method != "newton":
+            raise ValueError(f"Expected jacobian_tol only with method 'newton' (it reuses the Newton metric's "
+                             f"Jacobian); got jacobian_tol={self.jacobian_tol} with method {self.method!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -119,7 +122,7 @@ def _run_chunk(model, name, task, level, cfg, trials, rows, world):
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method,
-                         jacobian_tol=cfg.jacobian_tol if cfg.method == "newton" else 0.0)
+                         jacobian_tol=cfg.jacobian_tol)
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))
