@@ -128,7 +128,7 @@ def test_bad_construction_and_inputs():
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
 
 
-SHIPPED_MAX_TEST_MSE = 0.0011
+SHIPPED_MAX_TEST_MSE = 0.001  # the shipped stage 4: 0.000939 on its held-out set
 """The shipped checkpoint's held-out MSE bound: it recorded 0.001092 on the held-out tenth of
 data/sim_nao_12000_authors.npz after 4800 fine-tuning steps from training/decoder_sim (9700
 steps, 0.001495 on its own dataset; the authors' figure is 0.0015); the resume state is
@@ -144,8 +144,8 @@ def test_shipped_checkpoint_quality():
 
 def test_shipped_checkpoint_predicts_the_world():
     """On fresh seeded poses from the authors' Gaussian (the benchmark's cores), the shipped
-    decoder's mean squared error against the world's observations is 0.0013 (median 0.00092;
-    the decoder it was fine-tuned from: 0.0018, median 0.0012)."""
+    decoder's mean squared error against the world's observations is 0.00102 (median 0.00073;
+    the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, README)."""
     pytest.importorskip("pybullet")
     from pixelai.constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
     from renderers.nao_world import NaoWorld
@@ -163,4 +163,4 @@ def test_shipped_checkpoint_predicts_the_world():
     with torch.no_grad():
         pred = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT).eval()(torch.tensor(np.array(poses), dtype=torch.float32))
     mse = ((pred.numpy() - np.array(views)) ** 2).mean(axis=(1, 2, 3))
-    assert mse.mean() < 0.0016 and np.median(mse) < 0.0011, (mse.mean(), np.median(mse))
+    assert mse.mean() < 0.0013 and np.median(mse) < 0.0009, (mse.mean(), np.median(mse))
