@@ -138,14 +138,14 @@ def test_interrupted_run_resumes_to_the_same_result(reduced_run):
         run_benchmark(out, BenchmarkConfig(models=("decoder",), trials=TrialConfig(**REDUCED)), show_progress=False)
 
 
-# Measured on this reduced run with the shipped decoder (stage 2, test MSE 0.001092), 2-core CPU,
-# one thread: decoder perception mean MAE 0.82 / 1.19 deg (L1 / L2), action success 6/6 and 5/6;
-# silhouette perception 0.83 / 0.83 deg, action success 6/6 and 2/6. The full run (50 x 10
-# trials, README) measured mean MAE 1.62 / 2.07 (decoder) and 0.94 / 1.80 (silhouette): these
-# three cores are easier than the average core, so the thresholds add a margin to the reduced
-# run's values and stay below the full run's means.
+# Measured on this reduced run with the shipped decoder (stage 4, test MSE 0.000939), 2-core CPU,
+# one thread: decoder perception mean MAE 0.95 / 1.29 deg (L1 / L2), action success 6/6 and 4/6
+# (stage 2: 0.82 / 1.19, 6/6 and 5/6); silhouette perception 0.83 / 0.83 deg, action success 6/6
+# and 2/6. The full run (50 x 10 trials, README) measured mean MAE 1.37 / 1.71 (decoder) and
+# 0.94 / 1.80 (silhouette), and 50 x 1 action trials 80 / 80 % (decoder): the thresholds add a
+# margin (one trial for the action) to the reduced run's values and stay below the full run's means.
 PERCEPTION_MAX_MAE = {("decoder", "1"): 1.2, ("decoder", "2"): 1.6, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
-ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.6, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.15}
+ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.5, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.15}
 
 
 @pytest.mark.parametrize("key", sorted(PERCEPTION_MAX_MAE))
