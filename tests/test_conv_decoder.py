@@ -1,5 +1,7 @@
 """ConvDecoder: architecture, checkpoints, the authors' weights."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -142,25 +144,13 @@ def test_shipped_checkpoint_quality():
     assert "data_seed" in meta and "dataset_provenance" in meta
 
 
-def test_shipped_checkpoint_predicts_the_world():
+def test_shipped_checkpoint_predicts_the_world(monkeypatch):
     """On fresh seeded poses from the authors' Gaussian (the benchmark's cores), the shipped
     decoder's mean squared error against the world's observations is 0.00102 (median 0.00073;
     the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, README)."""
     pytest.importorskip("pybullet")
-    from pixelai.constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
-    from renderers.nao_world import NaoWorld
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from decoder_vs_world import fresh_views, per_image_mse  # python experiments/decoder_vs_world.py
 
-    lo, hi = (np.array([JOINT_LIMITS[n][i] for n in JOINT_NAMES]) for i in (0, 1))
-    rng = np.random.default_rng(123)
-    poses, views = [], []
-    with NaoWorld(noise_std=0.007, seed=5) as world:
-        while len(poses) < 64:
-            q = np.clip(rng.multivariate_normal(NAO_GAUSSIAN_MEAN, NAO_GAUSSIAN_COV), lo, hi)
-            view = world.reset(q)
-            if world.arm_coverage() > 0.04:
-                poses.append(q)
-                views.append(view)
-    with torch.no_grad():
-        pred = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT).eval()(torch.tensor(np.array(poses), dtype=torch.float32))
-    mse = ((pred.numpy() - np.array(views)) ** 2).mean(axis=(1, 2, 3))
+    mse = per_image_mse(SHIPPED_CHECKPOINT, *fresh_views(64, seed=123, world_seed=5))
     assert mse.mean() < 0.0013 and np.median(mse) < 0.0009, (mse.mean(), np.median(mse))

@@ -1,0 +1,83 @@
+"""Speed of the Newton updates' Jacobian dg/dmu: a model's own `jacobian` against torch's forward AD.
+
+    python benchmarks/jacobian_speed.py [--checkpoint pixelai/checkpoints/decoder_sim.pt]
+        [--batches 1 50] [--repeats 5] [--threads 1] [--out benchmarks/results/jacobian_speed.json]
+
+For the convolutional decoder, times `ConvDecoder.jacobian(mu)` (the tangents carried through
+the layers by hand) and the forward-mode AD pass that `pixelai.free_energy.jacobian_forward`
+falls back on for a model without one, interleaved, on seeded poses near the authors' Gaussian
+mean; prints the median of each, their ratio and the largest difference between the two
+Jacobians (float32), and saves JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pixelai.atomic_io import atomic_text  # noqa: E402
+from pixelai.constants import NAO_GAUSSIAN_MEAN  # noqa: E402
+from pixelai.conv_decoder import SHIPPED_CHECKPOINT, ConvDecoder  # noqa: E402
+
+
+def forward_ad_jacobian(model, mu: torch.Tensor) -> torch.Tensor:
+    """dg/dmu (B, P, n) by torch's forward-mode AD on n*B rows (the engine's generic path)."""
+    import torch.autograd.forward_ad as fwAD
+
+    b, n = mu.shape
+    primal = mu.repeat_interleave(n, dim=0)
+    tangent = torch.eye(n, dtype=mu.dtype).repeat(b, 1)
+    with fwAD.dual_level():
+        _, dg = fwAD.unpack_dual(model(fwAD.make_dual(primal, tangent)))
+    return dg.reshape(b, n, -1).transpose(1, 2)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, default=SHIPPED_CHECKPOINT, help="decoder checkpoint (default: shipped)")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 50], help="batch sizes (default: 1 50)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs of each, after one warm-up (default: 5)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/jacobian_speed.json"))
+    args = ap.parse_args(argv)
+    if min(args.batches) < 1 or args.repeats < 1 or args.threads < 1:
+        ap.error(f"Expected batches, repeats and threads >= 1; got {args.batches}, {args.repeats}, {args.threads}")
+    torch.set_num_threads(args.threads)
+    model = ConvDecoder.from_checkpoint(args.checkpoint).eval()
+    gen = torch.Generator().manual_seed(0)
+    report = {"checkpoint": str(args.checkpoint), "threads": args.threads, "repeats": args.repeats,
+              "machine": platform.platform(), "torch": torch.__version__, "batches": {}}
+    for b in args.batches:
+        mu = torch.tensor(NAO_GAUSSIAN_MEAN) + 0.1 * torch.randn(b, 4, generator=gen)
+        ways = {"own jacobian": lambda: model.jacobian(mu)[1], "forward AD": lambda: forward_ad_jacobian(model, mu)}
+        times = {name: [] for name in ways}
+        results = {name: fn().detach() for name, fn in ways.items()}  # warm-up, and the Jacobians compared
+        for _ in range(args.repeats):
+            for name, fn in ways.items():
+                start = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - start)
+        med = {name: 1e3 * statistics.median(t) for name, t in times.items()}
+        diff = float((results["own jacobian"] - results["forward AD"]).abs().max())
+        report["batches"][str(b)] = {"median_ms": med, "forward_ad_over_own": med["forward AD"] / med["own jacobian"],
+                                     "max_abs_difference": diff,
+                                     "max_abs_jacobian": float(results["forward AD"].abs().max())}
+        print(f"batch {b:4d}: own jacobian {med['own jacobian']:8.1f} ms, forward AD {med['forward AD']:8.1f} ms "
+              f"({med['forward AD'] / med['own jacobian']:.2f}x), max difference {diff:.2e}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_text(args.out, json.dumps(report, indent=2))
+    print(f"wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

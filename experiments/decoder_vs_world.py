@@ -1,0 +1,70 @@
+"""How well decoder checkpoints predict the world on fresh poses from the authors' Gaussian.
+
+    python experiments/decoder_vs_world.py CHECKPOINT [CHECKPOINT ...] [--poses 64] [--seed 123]
+        [--world-seed 5]
+
+Draws --poses seeded poses from the authors' Gaussian (the benchmark's cores come from it),
+clipped to the joint limits and kept when the arm covers > 4 % of the view, renders them in the
+world (pixel noise 0.007, seeded) and prints each checkpoint's mean and median per-image squared
+error against those observations. tests/test_conv_decoder.py bounds the shipped decoder's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pixelai.constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN  # noqa: E402
+from pixelai.conv_decoder import ConvDecoder  # noqa: E402
+
+
+def fresh_views(poses: int, seed: int, world_seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(angles (N, 4) rad, observations (N, 1, 56, 80)) of N in-view poses from the authors' Gaussian."""
+    from renderers.nao_world import NaoWorld
+
+    lo, hi = (np.array([JOINT_LIMITS[n][i] for n in JOINT_NAMES]) for i in (0, 1))
+    rng = np.random.default_rng(seed)
+    angles, views = [], []
+    with NaoWorld(noise_std=0.007, seed=world_seed) as world:
+        while len(angles) < poses:
+            q = np.clip(rng.multivariate_normal(NAO_GAUSSIAN_MEAN, NAO_GAUSSIAN_COV), lo, hi)
+            view = world.reset(q)
+            if world.arm_coverage() > 0.04:
+                angles.append(q)
+                views.append(view)
+    return np.array(angles), np.array(views)
+
+
+def per_image_mse(checkpoint, angles: np.ndarray, views: np.ndarray) -> np.ndarray:
+    """(N,) mean squared error of each of the checkpoint's predictions against the views."""
+    with torch.no_grad():
+        pred = ConvDecoder.from_checkpoint(checkpoint).eval()(torch.tensor(angles, dtype=torch.float32))
+    return ((pred.numpy() - views) ** 2).mean(axis=(1, 2, 3))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoints", nargs="+", type=Path, help="ConvDecoder checkpoints")
+    ap.add_argument("--poses", type=int, default=64, help="fresh in-view poses (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=123, help="seed of the poses (default: %(default)s)")
+    ap.add_argument("--world-seed", type=int, default=5, help="seed of the world's pixel noise (default: %(default)s)")
+    args = ap.parse_args(argv)
+    if args.poses < 1:
+        ap.error(f"Expected --poses >= 1; got {args.poses}")
+    angles, views = fresh_views(args.poses, args.seed, args.world_seed)
+    report = {}
+    for path in args.checkpoints:
+        mse = per_image_mse(path, angles, views)
+        report[str(path)] = {"mean": float(mse.mean()), "median": float(np.median(mse))}
+        print(f"{path}: MSE mean {mse.mean():.5f}, median {np.median(mse):.5f} ({args.poses} poses)")
+    return report
+
+
+if __name__ == "__main__":
+    main()
