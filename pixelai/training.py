@@ -1,8 +1,8 @@
 """Train the ConvDecoder with the paper's recipe; resumable, deterministic for a seed.
 
 Adam (lr 1e-4), lr x0.95 every 5000 steps, mini-batch 200, MSE, dropout 0.15 before the last
-layer, 10 % held out for testing; the checkpoint with the best test error is kept, and training stops once the test error has not
-improved for `patience` steps.
+layer, 10 % held out for testing; the checkpoint with the best test error is kept, and training
+stops once the test error has not improved for `patience` steps.
 """
 
 from __future__ import annotations

@@ -36,7 +36,8 @@ class SilhouetteModel(ForwardModel):
     urdf: path of the URDF for the defaults (default: the project's NAO, renderers.urdf_path()).
 
     forward(mu): mu (B, n) rad in the order of `joint_names` -> (B, 1, H, W) in [0, 1], in mu's
-    dtype. Buffers are float32 (``.double()`` for float64 throughout; ``.to(device)`` for CUDA).
+    dtype. The parts' kernels run in one autograd node; a kinematics or shader whose class
+    overrides `forward` is called through it instead (the composed path). Buffers are float32 (``.double()`` for float64 throughout; ``.to(device)`` for CUDA).
     """
 
     def __init__(self, *, geometry: ArmGeometry | None = None, kinematics: ArmKinematics | None = None,
@@ -173,8 +174,8 @@ class _PlaceSolids(torch.autograd.Function):
 
 class _Render(torch.autograd.Function):
     """mu (B, n) -> image (B, P): ArmKinematics, the placement of the solids and the shader's
-    kernel in one node, their backward passes chained (one autograd node instead of three,
-    which is most of the cost of a call at batch 1)."""
+    kernel in one node, their backward passes chained. One autograd node instead of three
+    saves the per-node cost (about 50 us each here), which counts at batch 1."""
 
     @staticmethod
     def forward(ctx, mu, model: SilhouetteModel, coverage: bool):

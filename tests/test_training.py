@@ -79,3 +79,19 @@ def test_init_starts_from_a_checkpoint_and_keeps_its_normalisation(dataset, tmp_
         assert torch.allclose(tuned.state_dict()[key], value, atol=1e-8), key
     with pytest.raises(ValueError, match="init"):
         train(dataset, tmp_path / "tuned", cfg, show_progress=False)
+
+
+def test_dropout_setting(dataset, tmp_path):
+    with pytest.raises(ValueError, match="dropout"):
+        TrainConfig(dropout=1.0)
+    train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10, "dropout": 0.0}),
+          show_progress=False)
+    assert ConvDecoder.from_checkpoint(tmp_path / "best.pt").metadata["dropout"] == 0.0
+    # A state written before dropout was a setting (no key) resumes as the 0.15 it was trained with.
+    state = torch.load(tmp_path / "last.pt", weights_only=True)
+    del state["config"]["dropout"]
+    torch.save(state, tmp_path / "last.pt")
+    with pytest.raises(ValueError, match="same config"):
+        train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "eval_every": 10, "dropout": 0.0}),
+              show_progress=False)
+    train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "eval_every": 10}), show_progress=False)
