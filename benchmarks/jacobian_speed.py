@@ -5,9 +5,9 @@
 
 For the convolutional decoder, times `ConvDecoder.jacobian(mu)` (the tangents carried through
 the layers by hand) and the forward-mode AD pass that `pixelai.free_energy.jacobian_forward`
-falls back on for a model without one, interleaved, on seeded poses near the authors' Gaussian
-mean; prints the median of each, their ratio and the largest difference between the two
-Jacobians (float32), and saves JSON.
+takes for a model without one (`use_own=False`), interleaved, on seeded poses near the
+authors' Gaussian mean; prints the median of each, their ratio and the largest difference
+between the two Jacobians (float32), and saves JSON.
 """
 
 from __future__ import annotations
@@ -27,18 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import NAO_GAUSSIAN_MEAN  # noqa: E402
 from pixelai.conv_decoder import SHIPPED_CHECKPOINT, ConvDecoder  # noqa: E402
-
-
-def forward_ad_jacobian(model, mu: torch.Tensor) -> torch.Tensor:
-    """dg/dmu (B, P, n) by torch's forward-mode AD on n*B rows (the engine's generic path)."""
-    import torch.autograd.forward_ad as fwAD
-
-    b, n = mu.shape
-    primal = mu.repeat_interleave(n, dim=0)
-    tangent = torch.eye(n, dtype=mu.dtype).repeat(b, 1)
-    with fwAD.dual_level():
-        _, dg = fwAD.unpack_dual(model(fwAD.make_dual(primal, tangent)))
-    return dg.reshape(b, n, -1).transpose(1, 2)
+from pixelai.free_energy import jacobian_forward  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -58,7 +47,8 @@ def main(argv=None) -> dict:
               "machine": platform.platform(), "torch": torch.__version__, "batches": {}}
     for b in args.batches:
         mu = torch.tensor(NAO_GAUSSIAN_MEAN) + 0.1 * torch.randn(b, 4, generator=gen)
-        ways = {"own jacobian": lambda: model.jacobian(mu)[1], "forward AD": lambda: forward_ad_jacobian(model, mu)}
+        ways = {"own jacobian": lambda: jacobian_forward(model, mu)[1],
+                "forward AD": lambda: jacobian_forward(model, mu, use_own=False)[1]}
         times = {name: [] for name in ways}
         results = {name: fn().detach() for name, fn in ways.items()}  # warm-up, and the Jacobians compared
         for _ in range(args.repeats):

@@ -128,17 +128,18 @@ def adapt_sigma_v(sigma_v: torch.Tensor, adapted: torch.Tensor, error: torch.Ten
     return torch.where(crossing, sigma_v * gamma, sigma_v), adapted | crossing
 
 
-def jacobian_forward(model, mu: torch.Tensor, *, fd_step: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+def jacobian_forward(model, mu: torch.Tensor, *, fd_step: float = 1e-3,
+                     use_own: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """g(mu) (B, P) and dg/dmu (B, P, n) in one batched pass of the model on n*B rows.
 
     A model with its own `jacobian(mu) -> (g (B, P), dg/dmu (B, P, n))` (ConvDecoder) is asked
-    for it. Otherwise forward-mode AD; a model that does not support it (e.g. a custom
+    for it (unless use_own=False). Otherwise forward-mode AD; a model that does not support it (e.g. a custom
     autograd.Function without jvp) gets central finite differences with step fd_step (rad)
     instead, on 2n*B rows.
     """
     import torch.autograd.forward_ad as fwAD
 
-    own = getattr(model, "jacobian", None)
+    own = getattr(model, "jacobian", None) if use_own else None
     if callable(own):
         g, jac = own(mu.detach())
         return g.detach(), jac.detach()
