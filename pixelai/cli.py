@@ -32,7 +32,8 @@ def _train(args) -> int:
                       batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
                       dropout=args.dropout)
-    summary = train(args.dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
+    dataset = args.dataset[0] if len(args.dataset) == 1 else args.dataset
+    summary = train(dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
                     max_seconds=args.max_seconds, init=args.init)
     print(json.dumps(summary, indent=2))
     if args.export:
@@ -71,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train the convolutional decoder (resumable)",
                        description="Train the ConvDecoder with the paper's recipe. Rerunning with the same --out "
                                    "resumes from its last.pt; the best test checkpoint is best.pt.")
-    t.add_argument("--dataset", default="data/sim_nao_3200.npz", help="dataset from make-dataset (default: %(default)s)")
+    t.add_argument("--dataset", nargs="+", default=["data/sim_nao_3200.npz"],
+                   help="dataset(s) from make-dataset; several are trained on as one (default: %(default)s)")
     t.add_argument("--out", default="runs/decoder_sim", help="run directory (default: %(default)s)")
     t.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default: %(default)s)")
     t.add_argument("--lr-decay", type=float, default=0.95, help="learning-rate factor (default: %(default)s)")

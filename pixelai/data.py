@@ -195,3 +195,19 @@ def load_dataset(path) -> dict:
         return {"angles": f["angles"].astype(np.float32),
                 "images": (f["images"].astype(np.float32) / 255.0)[:, None],
                 "method": f["method"], "provenance": json.loads(str(f["provenance"]))}
+
+
+def load_datasets(paths) -> dict:
+    """Several datasets as one, in the order given (angles, images and method concatenated;
+    provenance a list). They must come from the same camera resolution (`make-dataset
+    --resolution`), or their images would not be the same observation."""
+    parts = [load_dataset(p) for p in paths]
+    if not parts:
+        raise ValueError("Expected at least one dataset path; got none")
+    resolutions = [p["provenance"].get("config", {}).get("resolution") for p in parts]
+    if any(r != resolutions[0] for r in resolutions):
+        raise ValueError(f"Expected datasets rendered at one resolution; got {dict(zip(map(str, paths), resolutions))}")
+    return {"angles": np.concatenate([p["angles"] for p in parts]),
+            "images": np.concatenate([p["images"] for p in parts]),
+            "method": np.concatenate([p["method"] for p in parts]),
+            "provenance": [p["provenance"] for p in parts]}

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from .atomic_io import atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
-from .data import load_dataset
+from .data import load_datasets
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,8 @@ def _plot_curve(history: dict, path: Path) -> None:
 def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=None, show_progress: bool = True,
           max_seconds: float | None = None, init=None) -> dict:
     """Train (or resume) in `out_dir`: last.pt (resume state), best.pt (best test checkpoint),
-    history.json and loss_curve.png. Returns the summary. `max_seconds` stops cleanly early
+    history.json and loss_curve.png. `dataset_path`: one dataset, or a list of them trained on as
+    one (concatenated in that order, then split). Returns the summary. `max_seconds` stops cleanly early
     (resumable). `init`: a ConvDecoder checkpoint to start from (fine-tuning; its joint
     normalisation is kept) instead of a fresh seeded initialisation."""
     out = Path(out_dir)
@@ -107,7 +108,9 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    data = load_dataset(dataset_path)
+    paths = [dataset_path] if isinstance(dataset_path, (str, Path)) else list(dataset_path)
+    data = load_datasets(paths)
+    dataset_key = str(paths[0]) if len(paths) == 1 else [str(p) for p in paths]  # one path as before
     angles = torch.as_tensor(data["angles"])
     images = torch.as_tensor(data["images"])
     train_idx, test_idx = split_indices(len(angles), cfg.test_fraction, cfg.seed)
@@ -131,10 +134,10 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=True)
         if (_run_identity(state["config"]) != _run_identity(asdict(cfg))
-                or state["dataset"] != str(dataset_path) or state.get("init") != init):
+                or state["dataset"] != dataset_key or state.get("init") != init):
             raise ValueError(f"Expected to resume {last} with the same config (up to {RESUME_MAY_CHANGE}), "
                              f"dataset and init; got {state['config']} / {state['dataset']} / {state.get('init')} "
-                             f"there, {asdict(cfg)} / {dataset_path} / {init} now")
+                             f"there, {asdict(cfg)} / {dataset_key} / {init} now")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -146,14 +149,16 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     else:
         order, pos = torch.randperm(len(xa), generator=gen), 0
 
-    meta = {"dataset": str(dataset_path), "dataset_provenance": data["provenance"], "train_config": asdict(cfg),
-            "data_seed": data["provenance"]["config"]["seed"], "init": init}
+    provenance = data["provenance"] if len(paths) > 1 else data["provenance"][0]
+    seeds = [p["config"]["seed"] for p in data["provenance"]]
+    meta = {"dataset": dataset_key, "dataset_provenance": provenance, "train_config": asdict(cfg),
+            "data_seed": seeds if len(paths) > 1 else seeds[0], "init": init}
 
     def save_state():
         atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                            "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step,
                            "best": best, "best_step": best_step, "elapsed": elapsed, "config": asdict(cfg),
-                           "dataset": str(dataset_path), "init": init, "history": json.dumps(history),
+                           "dataset": dataset_key, "init": init, "history": json.dumps(history),
                            "order": order, "pos": pos}, last)
         atomic_text(out / "history.json", json.dumps(history))
         _plot_curve(history, out / "loss_curve.png")

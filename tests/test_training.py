@@ -95,3 +95,36 @@ def test_dropout_setting(dataset, tmp_path):
         train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "eval_every": 10, "dropout": 0.0}),
               show_progress=False)
     train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "eval_every": 10}), show_progress=False)
+
+
+def _resaved(dataset, path, **config):
+    """The toy dataset saved again with other provenance settings."""
+    from pixelai.data import load_dataset
+
+    d = load_dataset(dataset)
+    images = np.round(d["images"][:, 0] * 255).astype(np.uint8)
+    return save_dataset({"angles": d["angles"], "images": images, "method": d["method"],
+                         "provenance": {"config": {"seed": 0, **config}}}, path)
+
+
+def test_several_datasets_train_as_their_concatenation(dataset, tmp_path):
+    from pixelai.data import load_dataset, load_datasets
+
+    second = _resaved(dataset, tmp_path / "second.npz", seed=5)
+    both = load_datasets([dataset, second])
+    one = load_dataset(dataset)
+    assert len(both["angles"]) == 2 * len(one["angles"])
+    np.testing.assert_array_equal(both["images"][len(one["images"]):], one["images"])
+    assert [p["config"]["seed"] for p in both["provenance"]] == [0, 5]
+
+    cfg = TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10})
+    train([dataset, second], tmp_path / "run", cfg, show_progress=False)
+    meta = ConvDecoder.from_checkpoint(tmp_path / "run" / "best.pt").metadata
+    assert meta["dataset"] == [str(dataset), str(second)] and meta["data_seed"] == [0, 5]
+    with pytest.raises(ValueError, match="same config"):  # resuming with another list of datasets
+        train([second, dataset], tmp_path / "run", TrainConfig(**{**CFG, "max_steps": 20, "eval_every": 10}),
+              show_progress=False)
+
+    other = _resaved(dataset, tmp_path / "other.npz", resolution=[320, 240])
+    with pytest.raises(ValueError, match="one resolution"):
+        load_datasets([dataset, other])
