@@ -109,13 +109,19 @@ class NaoWorld:
         self._q = q.copy()
         self._frame = None
 
-    def reset(self, q) -> np.ndarray:
-        """Put the arm at q (rad, within the joint limits) and return the observation."""
+    def reset(self, q, *, seed=None) -> np.ndarray:
+        """Put the arm at q (rad, within the joint limits) and return the observation.
+
+        seed: if given, the pixel-noise generator restarts from it (as Gymnasium's
+        ``reset(seed=...)``), so what follows does not depend on what the world rendered before.
+        """
         q = _vector(q, "q")
         bad = (q < _LOWER - 1e-9) | (q > _UPPER + 1e-9)
         if bad.any():
             names = [JOINT_NAMES[i] for i in np.flatnonzero(bad)]
             raise ValueError(f"Expected q within the joint limits {JOINT_LIMITS}; got {q} ({names} outside)")
+        if seed is not None:
+            self.seed, self._rng = seed, np.random.default_rng(seed)
         self._set(np.clip(q, _LOWER, _UPPER))
         return self.observation()
 

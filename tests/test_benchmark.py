@@ -124,10 +124,13 @@ def test_interrupted_run_resumes_to_the_same_result(reduced_run):
 
     out, cfg, summary = reduced_run
     chunk = out / "chunks" / "decoder_perception_L2_001.npz"
-    before = np.load(chunk)["mu"]
+    action = out / "chunks" / "silhouette_action_L1_000.npz"  # its world noise is the chunk's own
+    before, before_q = np.load(chunk)["mu"], np.load(action)["q"]
     chunk.unlink()
+    action.unlink()
     again = run_benchmark(out, cfg, show_progress=False)
     assert np.array_equal(np.load(chunk)["mu"], before)
+    assert np.array_equal(np.load(action)["q"], before_q)
 
     def metrics(s):
         return {(m, t, lvl): {k: v for k, v in r.items() if k != "seconds"}
@@ -136,6 +139,22 @@ def test_interrupted_run_resumes_to_the_same_result(reduced_run):
     assert metrics(again) == metrics(summary)
     with pytest.raises(ValueError, match="same configuration"):
         run_benchmark(out, BenchmarkConfig(models=("decoder",), trials=TrialConfig(**REDUCED)), show_progress=False)
+
+
+def test_workers_give_the_same_chunks(reduced_run, tmp_path):
+    from pixelai.benchmark import run_benchmark
+
+    out, cfg, _ = reduced_run
+    sub = BenchmarkConfig(**{**cfg.__dict__, "models": ("decoder",), "levels": (1,)})
+    run_benchmark(tmp_path, sub, show_progress=False, workers=2)
+    assert json.loads((tmp_path / "config.json").read_text())["workers"] == 2
+    for path in sorted((tmp_path / "chunks").glob("*.npz")):
+        mine, theirs = np.load(path), np.load(out / "chunks" / path.name)
+        for key in ("mu", "steps", "visual_error") + (("q",) if "action" in path.name else ()):
+            assert np.array_equal(mine[key], theirs[key]), (path.name, key)
+    assert len(list((tmp_path / "chunks").glob("*.npz"))) == 4  # 2 tasks x 2 chunks of level 1
+    with pytest.raises(ValueError, match="workers"):
+        run_benchmark(tmp_path, sub, show_progress=False, workers=0)
 
 
 # Measured on this reduced run with the shipped decoder (stage 4, test MSE 0.000939), 2-core CPU,

@@ -59,6 +59,11 @@ def test_same_seed_same_noisy_images(in_view_poses):
             clean.reset(in_view_poses[1])
             diff = a.camera_image().astype(float) - clean.camera_image()
         assert 1.2 < diff[~a.segmentation()].std() < 2.4  # std 0.007 * 255 = 1.8 grey levels
+        # reset(seed=...) restarts the noise: the frames then do not depend on the world's past.
+        first = a.reset(in_view_poses[0], seed=9)
+        c.reset(in_view_poses[1])
+        assert np.array_equal(c.reset(in_view_poses[0], seed=9), first)
+        assert np.array_equal(a.reset(in_view_poses[1]), c.reset(in_view_poses[1]))
 
 
 def test_bad_inputs(world):

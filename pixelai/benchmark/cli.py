@@ -40,6 +40,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--model-option", action="append", default=[], metavar="MODEL:KEY=VALUE",
                     help="a string option for load_forward_model of one model, repeatable, e.g. "
                          "decoder:path=runs/mine/best.pt to benchmark another decoder checkpoint")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="processes the chunks run in, side by side (e.g. the number of CPU cores); the "
+                         "results do not depend on it (default: %(default)s)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -78,9 +81,13 @@ def run_from_args(args) -> int:
 
     cfg = config_from_args(args)
     out = args.out or Path("results") / time.strftime("%Y%m%d-%H%M%S")
-    run_benchmark(out, cfg, show_progress=not args.quiet)
+    if args.workers < 1:
+        raise SystemExit(f"Expected --workers >= 1; got {args.workers}")
+    t0 = time.perf_counter()
+    run_benchmark(out, cfg, show_progress=not args.quiet, workers=args.workers)
     print((out / "summary.md").read_text())
-    print(f"results in {out} (summary.md, summary.json, trials.csv, plots/)")
+    print(f"results in {out} (summary.md, summary.json, trials.csv, plots/); this run took "
+          f"{(time.perf_counter() - t0) / 60:.1f} min with {args.workers} worker(s)")
     return 0
 
 

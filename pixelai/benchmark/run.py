@@ -99,17 +99,31 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-def _check_config(out: Path, cfg: BenchmarkConfig) -> None:
+def _check_config(out: Path, cfg: BenchmarkConfig, workers: int = 1) -> None:
     path = out / "config.json"
     if path.is_file():
         old = json.loads(path.read_text())["config"]
         if old != cfg.to_json():
             raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got {old} there "
                              f"and {cfg.to_json()} now. Use another --out.")
-    atomic_text(path, json.dumps(_provenance(cfg), indent=2))
+    provenance = _provenance(cfg)
+    if workers > 1:
+        provenance["torch_threads"] = _worker_threads(workers)
+    atomic_text(path, json.dumps({**provenance, "workers": workers}, indent=2))
 
 
-def _run_chunk(model, name, task, level, cfg, trials, rows, world):
+def _worker_threads(workers: int) -> int:
+    """This process's torch threads shared among the workers."""
+    return max(1, torch.get_num_threads() // workers)
+
+
+def _noise_seed(cfg: BenchmarkConfig, level: int, chunk: int) -> int:
+    """The world's pixel-noise seed of one action chunk: from the trial seed, level and chunk
+    only, so a chunk's result does not depend on the order chunks run in (workers, resumes)."""
+    return int(np.random.SeedSequence([cfg.trials.seed + 1, level, chunk]).generate_state(1)[0])
+
+
+def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     target, starts = trials.trials(level)
     target, starts = target[rows], starts[rows]
     truth = trials.cores[target]
@@ -121,47 +135,114 @@ def _run_chunk(model, name, task, level, cfg, trials, rows, world):
                              method=cfg.method, device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
-                         device=cfg.device, method=cfg.method,
-                         jacobian_tol=cfg.jacobian_tol)
+                         device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
+                         noise_seed=_noise_seed(cfg, level, chunk))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))
     return res
 
 
-def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_progress: bool = True) -> dict:
-    """Run (or resume) every (model, task, level) of cfg into out_dir; returns the summary."""
-    from renderers.nao_world import NaoWorld
+def _chunk_path(out: Path, name: str, task: str, level: int, chunk: int) -> Path:
+    return out / "chunks" / f"{name}_{task}_L{level}_{chunk:03d}.npz"
 
+
+class _ChunkRunner:
+    """Runs chunks of one results directory, loading each model and the world once (one per
+    process when the chunks are spread over worker processes)."""
+
+    def __init__(self, out: Path, cfg: BenchmarkConfig, threads: int | None = None):
+        self.out, self.cfg = out, cfg
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.trials = load_or_build(out / "trials.npz", cfg.trials)
+        self.models, self.world = {}, None
+
+    def __call__(self, name: str, task: str, level: int, chunk: int, rows: np.ndarray) -> int:
+        cfg = self.cfg
+        if name not in self.models:
+            self.models[name] = load_forward_model(name, **cfg.options_for(name)).to(cfg.device).eval()
+        if task == "action" and self.world is None:
+            from renderers.nao_world import NaoWorld
+
+            self.world = NaoWorld(noise_std=cfg.trials.noise_std)
+        res = _run_chunk(self.models[name], name, task, level, cfg, self.trials, chunk, rows, self.world)
+        _atomic_npz(_chunk_path(self.out, name, task, level, chunk),
+                    **{k: (np.array(v) if not isinstance(v, list) else np.array(v, dtype=str)) for k, v in res.items()})
+        return len(rows)
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+
+_WORKER: _ChunkRunner | None = None
+
+
+def _worker_init(out: Path, cfg: BenchmarkConfig, threads: int) -> None:
+    global _WORKER
+    _WORKER = _ChunkRunner(out, cfg, threads)
+
+
+def _worker_run(job) -> tuple:
+    return job[:3], _WORKER(*job)
+
+
+def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_progress: bool = True,
+                  workers: int = 1) -> dict:
+    """Run (or resume) every (model, task, level) of cfg into out_dir; returns the summary.
+
+    workers: processes the chunks are spread over (sharing this process's torch threads);
+    the results do not depend on it, since every chunk is computed on its own (its own batch,
+    its own noise seed)."""
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"Expected workers an int >= 1; got {workers!r}")
     out = Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _check_config(out, cfg)
+    _check_config(out, cfg, workers)
     trials = load_or_build(out / "trials.npz", cfg.trials)
     n = trials.cores.shape[0] * trials.starts[1].shape[1]
     chunks = [np.arange(i, min(i + cfg.chunk, n)) for i in range(0, n, cfg.chunk)]
-    world = NaoWorld(noise_std=cfg.trials.noise_std, seed=cfg.trials.seed + 1) if "action" in cfg.tasks else None
+    runs = [(name, task, level) for name in cfg.models for task in cfg.tasks for level in cfg.levels]
+    jobs = [(*run, i, rows) for run in runs for i, rows in enumerate(chunks)
+            if not _chunk_path(out, *run, i).is_file()]
+    left = {run: sum(len(job[4]) for job in jobs if job[:3] == run) for run in runs}
+    bars = {run: tqdm(total=n, initial=n - left[run], disable=not show_progress, position=k, unit="trial",
+                      desc=f"{run[0]} {run[1]} level {run[2]}") for k, run in enumerate(runs)}
     try:
-        for name in cfg.models:
-            model = load_forward_model(name, **cfg.options_for(name)).to(cfg.device).eval()
-            for task in cfg.tasks:
-                for level in cfg.levels:
-                    todo = [(i, rows) for i, rows in enumerate(chunks)
-                            if not (out / "chunks" / f"{name}_{task}_L{level}_{i:03d}.npz").is_file()]
-                    bar = tqdm(total=n, initial=n - sum(len(r) for _, r in todo), disable=not show_progress,
-                               desc=f"{name} {task} level {level}", unit="trial")
-                    for i, rows in todo:
-                        res = _run_chunk(model, name, task, level, cfg, trials, rows, world)
-                        _atomic_npz(out / "chunks" / f"{name}_{task}_L{level}_{i:03d}.npz",
-                                    **{k: (np.array(v) if not isinstance(v, list) else np.array(v, dtype=str))
-                                       for k, v in res.items()})
-                        bar.update(len(rows))
-                    bar.close()
+        if workers == 1:
+            runner = _ChunkRunner(out, cfg)
+            try:
+                for job in jobs:
+                    bars[job[:3]].update(runner(*job))
+            finally:
+                runner.close()
+        else:
+            _run_in_workers(out, cfg, jobs, bars, workers)
     finally:
-        if world is not None:
-            world.close()
+        for bar in bars.values():
+            bar.close()
     from .report import write_report
 
     return write_report(out, cfg, trials)
+
+
+def _run_in_workers(out: Path, cfg: BenchmarkConfig, jobs: list, bars: dict, workers: int) -> None:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                             initargs=(out, cfg, _worker_threads(workers))) as pool:
+        futures = [pool.submit(_worker_run, job) for job in jobs]
+        try:
+            for future in as_completed(futures):
+                run, done = future.result()
+                bars[run].update(done)
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
 
 
 def load_results(out: Path, name: str, task: str, level: int) -> dict | None:
