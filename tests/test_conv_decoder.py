@@ -130,11 +130,11 @@ def test_bad_construction_and_inputs():
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
 
 
-SHIPPED_MAX_TEST_MSE = 0.001  # the shipped stage 4: 0.000939 on its held-out set
-"""The shipped checkpoint's held-out MSE bound: it recorded 0.001092 on the held-out tenth of
-data/sim_nao_12000_authors.npz after 4800 fine-tuning steps from training/decoder_sim (9700
-steps, 0.001495 on its own dataset; the authors' figure is 0.0015); the resume state is
-training/decoder_12000_authors (README)."""
+SHIPPED_MAX_TEST_MSE = 0.0009  # the shipped stage 5: 0.000836 on its held-out set
+"""The shipped checkpoint's held-out MSE bound: stage 5 recorded 0.000836 on the held-out 5 % of
+the three 36000-sample datasets after 5200 steps from stage 4 (0.000939 on its own held-out set;
+stage 1 0.001495 on the paper's recipe, the authors' figure is 0.0015); the resume state is
+training/decoder_108000_authors (README)."""
 
 
 def test_shipped_checkpoint_quality():
@@ -146,11 +146,12 @@ def test_shipped_checkpoint_quality():
 
 def test_shipped_checkpoint_predicts_the_world(monkeypatch):
     """On fresh seeded poses from the authors' Gaussian (the benchmark's cores), the shipped
-    decoder's mean squared error against the world's observations is 0.00102 (median 0.00073;
-    the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, README)."""
+    decoder's mean squared error against the world's observations is 0.00099 (median 0.00066;
+    the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, 0.00102 / 0.00073,
+    README)."""
     pytest.importorskip("pybullet")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
     from decoder_vs_world import fresh_views, per_image_mse  # python experiments/decoder_vs_world.py
 
     mse = per_image_mse(SHIPPED_CHECKPOINT, *fresh_views(64, seed=123, world_seed=5))
-    assert mse.mean() < 0.0013 and np.median(mse) < 0.0009, (mse.mean(), np.median(mse))
+    assert mse.mean() < 0.0012 and np.median(mse) < 0.0008, (mse.mean(), np.median(mse))
