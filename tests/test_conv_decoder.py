@@ -55,9 +55,18 @@ def test_jacobian_is_exact():
     g, jac = m.jacobian(mu)
     assert g.shape == (2, 56 * 80) and jac.shape == (2, 56 * 80, 4)
     assert torch.allclose(g, m(mu).flatten(1), rtol=0, atol=1e-14)
-    h = 1e-6
-    fd = torch.stack([(m(mu + h * e) - m(mu - h * e)).flatten(1) / (2 * h) for e in torch.eye(4, dtype=mu.dtype)], -1)
-    assert torch.allclose(jac, fd, rtol=1e-6, atol=1e-9)
+
+    def central(h):
+        with torch.no_grad():
+            return torch.stack([(m(mu + h * e) - m(mu - h * e)).flatten(1) / (2 * h)
+                                for e in torch.eye(4, dtype=mu.dtype)], -1)
+
+    # Where a ReLU switches within the step the difference quotient is not a derivative; there
+    # it changes with the step, so compare where steps of 1e-6 and 5e-7 agree (nearly everywhere).
+    fd, fd_half = central(1e-6), central(5e-7)
+    smooth = torch.isclose(fd, fd_half, rtol=1e-6, atol=1e-9)
+    assert smooth.float().mean() > 0.95
+    assert torch.allclose(jac[smooth], fd[smooth], rtol=1e-6, atol=1e-9)
     with fwAD.dual_level():
         _, tangent = fwAD.unpack_dual(m(fwAD.make_dual(mu, torch.tensor([[0.0, 1, 0, 0]] * 2, dtype=mu.dtype))))
     assert torch.allclose(jac[..., 1], tangent.flatten(1), rtol=1e-10, atol=1e-12)
