@@ -151,11 +151,11 @@ class _ChunkRunner:
     """Runs chunks of one results directory, loading each model and the world once (one per
     process when the chunks are spread over worker processes)."""
 
-    def __init__(self, out: Path, cfg: BenchmarkConfig, threads: int | None = None):
+    def __init__(self, out: Path, cfg: BenchmarkConfig, threads: int | None = None, trials=None):
         self.out, self.cfg = out, cfg
         if threads is not None:
             torch.set_num_threads(threads)
-        self.trials = load_or_build(out / "trials.npz", cfg.trials)
+        self.trials = load_or_build(out / "trials.npz", cfg.trials) if trials is None else trials
         self.models, self.world = {}, None
 
     def __call__(self, name: str, task: str, level: int, chunk: int, rows: np.ndarray) -> int:
@@ -212,7 +212,7 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
                       desc=f"{run[0]} {run[1]} level {run[2]}") for k, run in enumerate(runs)}
     try:
         if workers == 1:
-            runner = _ChunkRunner(out, cfg)
+            runner = _ChunkRunner(out, cfg, trials=trials)
             try:
                 for job in jobs:
                     bars[job[:3]].update(runner(*job))
