@@ -72,6 +72,9 @@ class ArmKinematics(torch.nn.Module):
         the identity).
 
     forward(mu): mu (B, n) rad, float32 or float64, on the module's device -> ArmPose in mu's dtype.
+    anchors: per output (links, then the camera) (r, C) with frame = (frame right after rotation
+    r) @ C, or (None, C) for a constant frame; axes: (R, 3) each rotation's axis in its own frame
+    (both float64 numpy).
     The constants are float32 buffers like any module's; `.double()` keeps them in float64.
     """
 
@@ -119,6 +122,22 @@ class ArmKinematics(torch.nn.Module):
                 if program[i][2] is not None:
                     moves[program[i][2], f] = 1.0
                 i = program[i][0]
+        # Each output as (rotation r, C): frame = (frame right after rotation r) @ C, or (None, C)
+        # for a frame that no rotation moves.
+        anchors = []
+        for w in self._outputs:
+            if isinstance(w, np.ndarray):
+                anchors.append((None, w))
+                continue
+            i, c = w[1], np.eye(4)
+            while program[i][2] is None:  # a constant step after its parent step
+                if program[i][1] is not None:
+                    c = constants[program[i][1]] @ c
+                i = program[i][0]
+            anchors.append((program[i][2], c))
+        self.anchors = tuple(anchors)
+        self.axes = np.array([[k[2, 1], k[0, 2], k[1, 0]] for k in skews]).reshape(-1, 3)
+        self._rotation_program = self._rotation_steps[-1] + 1 if self._rotation_steps else 0  # steps rotations need
 
         def buffer(arrays, shape):
             return torch.tensor(np.array(arrays, dtype=np.float64).reshape(shape))
@@ -191,8 +210,9 @@ class ArmKinematics(torch.nn.Module):
         frames = _ChainTransforms.apply(mu, self)  # (B, L + 1, 4, 4)
         return ArmPose(frames[:, :-1], frames[:, -1])
 
-    def _evaluate(self, mu: torch.Tensor):
-        """The output frames (B, L + 1, 4, 4) and the frames right after each rotation (B, R, 4, 4)."""
+    def _evaluate(self, mu: torch.Tensor, *, outputs: bool = True):
+        """The output frames (B, L + 1, 4, 4) (None unless `outputs`) and the frames right after
+        each rotation (B, R, 4, 4)."""
         dtype = mu.dtype
         b = mu.shape[0]
         constants = self.constants.to(dtype)
@@ -201,7 +221,7 @@ class ArmKinematics(torch.nn.Module):
         locals_ = torch.addcmul(torch.addcmul(local[:, 0], torch.sin(angles), local[:, 1]),
                                 torch.rsub(torch.cos(angles), 1), local[:, 2])  # (B, R, 4, 4)
         values = []
-        for parent_slot, pre_slot, joint_slot in self._program:
+        for parent_slot, pre_slot, joint_slot in self._program if outputs else self._program[:self._rotation_program]:
             if joint_slot is not None:
                 t = locals_[:, joint_slot]
                 if parent_slot is not None:
@@ -209,10 +229,13 @@ class ArmKinematics(torch.nn.Module):
             else:  # a constant after a parent step: (B * 4, 4) rows times the constant
                 t = values[parent_slot].reshape(-1, 4).mm(constants[pre_slot]).view(b, 4, 4)
             values.append(t)
+        joints = [values[i] for i in self._rotation_steps]
+        joints = torch.stack(joints, dim=1) if joints else mu.new_empty(b, 0, 4, 4)
+        if not outputs:
+            return None, joints
         fixed = iter(self.fixed_frames.to(dtype))
         frames = [values[w[1]] if isinstance(w, tuple) else next(fixed).expand(b, 4, 4) for w in self._outputs]
-        joints = [values[i] for i in self._rotation_steps]
-        return torch.stack(frames, dim=1), (torch.stack(joints, dim=1) if joints else mu.new_empty(b, 0, 4, 4))
+        return torch.stack(frames, dim=1), joints
 
     def _backward(self, frames: torch.Tensor, joints: torch.Tensor, grad_frames: torch.Tensor) -> torch.Tensor:
         """d loss / d mu (B, n) from d loss / d frames, given `_evaluate`'s (frames, joints).

@@ -89,7 +89,32 @@ class SilhouetteModel(ForwardModel):
         self.register_buffer("ellipsoid_offset", torch.tensor(np.array(offset).reshape(-1, 3)))
         self.register_buffer("ellipsoid_axes", torch.tensor(np.array(axes).reshape(-1, 3)))
         self.register_buffer("ellipsoid_links", torch.tensor(links, dtype=torch.long))
+        self._anchor_solids(kinematics, to_unit, offset)
         self.float()
+
+    def _anchor_solids(self, kinematics: ArmKinematics, to_unit: list, offset: list) -> None:
+        """Buffers of the fused path (_Render), which places the solids straight from the frames
+        right after each rotation: a link is (that frame) @ C, so capsule points become C P and
+        an ellipsoid's W and offset W' = W C_R^T and offset + W' C_t. Solids on constant frames
+        hang from an identity frame appended after the R rotations."""
+        r = len(kinematics.axes)
+        anchors = [kinematics.anchors[i] for i in self.capsule_links.tolist() + self.ellipsoid_links.tolist()]
+        index = [r if a is None else a for a, _ in anchors]
+        self._fixed_anchor = r in index
+        k = len(self.capsule_links)
+        points = [c @ p for (_, c), p in zip(anchors[:k], self.capsule_points.numpy())]
+        w = [np.array(t) @ c[:3, :3].T for (_, c), t in zip(anchors[k:], to_unit)]
+        off = [np.array(o) + wi @ c[:3, 3] for (_, c), o, wi in zip(anchors[k:], offset, w)]
+        self.register_buffer("anchored_points", torch.tensor(np.array(points).reshape(-1, 4, 2)))
+        self.register_buffer("anchored_to_unit", torch.tensor(np.array(w).reshape(-1, 3, 3)))
+        self.register_buffer("anchored_offset", torch.tensor(np.array(off).reshape(-1, 3)))
+        self.register_buffer("capsule_anchors", torch.tensor(index[:k], dtype=torch.long))
+        self.register_buffer("ellipsoid_anchors", torch.tensor(index[k:], dtype=torch.long))
+        # For the backward pass: the rotations' axes (homogeneous, in their own frames) and
+        # which solids (capsules, then ellipsoids) each moves.
+        self.register_buffer("joint_axes", torch.tensor(np.concatenate([kinematics.axes, np.zeros((r, 1))], 1)))
+        self.register_buffer("_vee", torch.tensor([7, 2, 3]))  # (2,1), (0,2), (1,0) of a flat 3x3
+        self.register_buffer("solid_moves", kinematics.moves[:, torch.cat([self.capsule_links, self.ellipsoid_links])])
 
     def set_sharpness(self, sharpness: float) -> None:
         """Change the shader's sharpness (coarse to fine: see SharpnessSchedule)."""
@@ -142,6 +167,20 @@ def _place(links: torch.Tensor, model: SilhouetteModel):
     return (pts[..., 0], pts[..., 1], to_unit, eye), (points, w, to_unit, origin)
 
 
+def _place_anchored(joints: torch.Tensor, model: SilhouetteModel):
+    """Capsules (start, axis) and ellipsoids (to_unit, eye) in the camera frame straight from the
+    frames right after each rotation (B, R, 4, 4) (SilhouetteModel._anchor_solids)."""
+    dtype = joints.dtype
+    if model._fixed_anchor:
+        joints = torch.cat([joints, torch.eye(4, dtype=dtype, device=joints.device).expand(joints.shape[0], 1, 4, 4)], 1)
+    top = joints[:, :, :3]
+    pts = top.index_select(1, model.capsule_anchors) @ model.anchored_points.to(dtype)  # (B, K, 3, 2)
+    pose = top.index_select(1, model.ellipsoid_anchors)  # (B, E, 3, 4)
+    to_unit = model.anchored_to_unit.to(dtype) @ pose[..., :3].transpose(-1, -2)
+    eye = -(to_unit @ pose[..., 3:])[..., 0] - model.anchored_offset.to(dtype)
+    return pts[..., 0], pts[..., 1], to_unit, eye
+
+
 def _place_backward(grads, saved, model: SilhouetteModel, shape) -> torch.Tensor:
     """d loss / d links (B, L, 4, 4) from the gradients of (start, axis, to_unit, eye)."""
     g_start, g_axis, g_to_unit, g_eye = grads
@@ -172,6 +211,34 @@ class _PlaceSolids(torch.autograd.Function):
         return _place_backward(grads, ctx.saved_tensors, ctx.model, ctx.shape), None
 
 
+def _joint_gradient(model: SilhouetteModel, joints: torch.Tensor, x: _Inputs, grads) -> torch.Tensor:
+    """d loss / d mu (B, n) from the gradients (p0, u, to_unit, eye) of the solids in the camera
+    frame, given the frames right after each rotation (B, R, 4, 4).
+
+    Rotation r turning at unit rate about the axis w through o moves a point p by w x (p - o), a
+    vector v by w x v, and an ellipsoid's to_unit m = W R^T by -m [w]x and its eye by m (w x o).
+    By the triple product, g . (w x v) = w . (v x g), every moved solid adds w . (S - o x F) to
+    d loss / d q_r, with S = p0 x g_p0 + u x g_u, F = g_p0 for a capsule and S = -vee(N - N^T)
+    (N = m^T g_m), F = -m^T g_eye for an ellipsoid.
+    """
+    g_p0, g_u, g_m, g_eye = grads
+    m_t = x.m.transpose(-1, -2)
+    asym = m_t @ g_m
+    asym = asym - asym.transpose(-1, -2)
+    torque = torch.cat([torch.linalg.cross(x.p0, g_p0) + torch.linalg.cross(x.u, g_u),
+                        asym.flatten(-2).index_select(-1, model._vee).neg_()], dim=1)  # S, (B, K + E, 3)
+    force = torch.cat([g_p0, (m_t @ g_eye[..., None])[..., 0].neg_()], dim=1)  # F
+    per_joint = model.solid_moves.to(g_p0.dtype) @ torch.cat([torque, force], dim=-1)  # (B, R, 6)
+    axis = (joints * model.joint_axes.to(g_p0.dtype)[:, None]).sum(-1)[..., :3]  # in the camera frame
+    grad_r = (axis * (per_joint[..., :3] - torch.linalg.cross(joints[..., :3, 3], per_joint[..., 3:]))).sum(-1)
+    kinematics = model.kinematics
+    if kinematics._in_order:
+        return grad_r
+    grad_mu = grad_r.new_zeros(grad_r.shape[0], len(kinematics.joint_names))
+    grad_mu[:, kinematics.columns] = grad_r
+    return grad_mu
+
+
 class _Render(torch.autograd.Function):
     """mu (B, n) -> image (B, P): ArmKinematics, the placement of the solids and the shader's
     kernel in one node, their backward passes chained. One autograd node instead of three
@@ -179,19 +246,18 @@ class _Render(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, mu, model: SilhouetteModel, coverage: bool):
-        frames, joints = model.kinematics._evaluate(mu)
-        solids, placed = _place(frames[:, :-1], model)
+        _, joints = model.kinematics._evaluate(mu, outputs=False)
+        solids = _place_anchored(joints, model)
         x, layouts, k = model._shader_inputs(model._solids(*solids, mu.dtype), coverage)
         image, planes = shade_forward(x, layouts, k, keep=ctx.needs_input_grad[0])
-        ctx.save_for_backward(frames, joints, *placed, *x)
+        ctx.save_for_backward(joints, *x)
         ctx.model, ctx.layouts, ctx.constants, ctx.planes = model, layouts, k, planes
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
-        frames, joints, *rest = ctx.saved_tensors
-        model = ctx.model
-        grads = shade_backward(grad_image, _Inputs(*rest[4:]), ctx.layouts, ctx.constants, ctx.planes)
+        joints, *rest = ctx.saved_tensors
+        x = _Inputs(*rest)
+        grads = shade_backward(grad_image, x, ctx.layouts, ctx.constants, ctx.planes)
         ctx.planes = None
-        grad_frames = _place_backward(grads, rest[:4], model, frames.shape)  # zero for the camera frame
-        return model.kinematics._backward(frames, joints, grad_frames), None, None
+        return _joint_gradient(ctx.model, joints, x, grads), None, None

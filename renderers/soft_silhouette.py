@@ -310,19 +310,6 @@ class _Selection:
             return v[None].expand(self.n, *v.shape).reshape(self.n * self.j, *v.shape[1:])
         return v[self.index[1]]
 
-    def per_slot(self, v: torch.Tensor) -> torch.Tensor:
-        """(n, P') per image -> (rows, slots)."""
-        if self.index is None:
-            return v[:, None].expand(self.n, self.j, -1).reshape(self.n * self.j, self.t * self.s)
-        return v.view(-1, self.s)[self.slots]
-
-    def keep(self, coverage: torch.Tensor) -> torch.Tensor:
-        """prod over primitives of (1 - coverage) per slot, (n, P'), from the rows' coverages."""
-        if self.index is None:
-            return torch.rsub(coverage, 1).view(self.n, self.j, self.t * self.s).prod(1)
-        log_keep = coverage.new_zeros(self.n * self.t, self.s).index_add_(0, self.slots, torch.log1p(-coverage))
-        return log_keep.exp_().view(self.n, self.t * self.s)
-
     def to_dense(self, values: torch.Tensor) -> torch.Tensor:
         """(rows, slots) or (rows, 3, slots) -> (n, J, P') or (n, J, 3, P'), zero where culled."""
         if self.index is None:
@@ -343,7 +330,7 @@ class _Selection:
 
 
 def _capsule_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dict:
-    """Logits of the capsules on their rows, with what the backward pass reuses.
+    """Signed distances and depths of the capsules on their rows, with what the backward pass reuses.
 
     Culling: a ray d within chord delta of the tile's centre ray passes at least sd_c - R delta
     from a capsule (sd_c: the centre ray's distance, R: the capsule's farthest point from the
@@ -363,12 +350,12 @@ def _capsule_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dic
     sel = _Selection(n, nk, tiles, culled)
     q = _segment_distance(sel.dense(x.p0 @ tiles.d), sel.dense(x.u @ tiles.d), sel.per_pair(f.view(-1, 1)),
                           sel.per_pair(c.view(-1, 1)), sel.per_pair(pp.view(-1, 1)), sel.per_primitive(radius))
-    q.update(_logits(q.pop("sd"), q.pop("t"), k), sel=sel)
+    q["sel"] = sel
     return q
 
 
 def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dict:
-    """Logits of the ellipsoids on their rows, with what the backward pass reuses.
+    """Signed distances and depths of the ellipsoids on their rows, with what the backward pass reuses.
 
     In unit space the ray is o + t D (D = M d), closest to the centre at t = -o.D / D.D, in
     pc = o + t D: unit distance du = |pc|, and metric = |diag(axes) pc| maps it back to metres
@@ -400,25 +387,67 @@ def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> d
     pc2 = pc * pc
     du = pc2.sum(1).clamp_min_(_EPS_SQ).sqrt_()
     metric = (pc2 * axes2).sum(1).clamp_min_(_EPS_SQ).sqrt_()
-    q = _logits(metric - metric / du, te, k)
-    q.update(dd=dd, o=o, axes2=axes2, h=h, pc=pc, du=du, metric=metric, sel=sel)
-    return q
+    return dict(sd=metric - metric / du, t=te, dd=dd, o=o, axes2=axes2, h=h, pc=pc, du=du, metric=metric, sel=sel)
+
+
+class _Joined:
+    """The rows of the capsules followed by those of the ellipsoids, so that the logits, the
+    sigmoid and the product over primitives run once over all solids.
+
+    Without culling the rows are concatenated per image ((n, K + E, P') planes); with culling
+    they are stacked (rows, S) with their slots concatenated.
+    """
+
+    def __init__(self, cap: _Selection, ell: _Selection):
+        self.cap, self.ell = cap, ell
+        self.dense = cap.index is None
+        if not self.dense:
+            self.slots = torch.cat([cap.slots, ell.slots])
+            self.rows = cap.slots.shape[0]
+
+    def cat(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        if not self.dense:
+            return torch.cat([a, b])
+        c, p = self.cap, a.shape[-1]
+        return torch.cat([a.view(c.n, c.j, p), b.view(c.n, self.ell.j, p)], 1).view(-1, p)
+
+    def split(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not self.dense:
+            return v[:self.rows], v[self.rows:]
+        c, p = self.cap, v.shape[-1]
+        v = v.view(c.n, c.j + self.ell.j, p)
+        return v[:, :c.j].reshape(-1, p), v[:, c.j:].reshape(-1, p)
+
+    def per_slot(self, v: torch.Tensor) -> torch.Tensor:
+        """(n, P') per image -> (rows, slots)."""
+        c = self.cap
+        if not self.dense:
+            return v.view(-1, c.s)[self.slots]
+        return v[:, None].expand(c.n, c.j + self.ell.j, -1).reshape(-1, v.shape[-1])
+
+    def keep(self, coverage: torch.Tensor) -> torch.Tensor:
+        """prod over solids of (1 - coverage) per slot, (n, P'), from the rows' coverages."""
+        c = self.cap
+        if self.dense:
+            return torch.rsub(coverage, 1).view(c.n, c.j + self.ell.j, coverage.shape[-1]).prod(1)
+        log_keep = coverage.new_zeros(c.n * c.t, c.s).index_add_(0, self.slots, torch.log1p(-coverage))
+        return log_keep.exp_().view(c.n, c.t * c.s)
 
 
 def _planes(x: _Inputs, layouts: _Layouts, k: _Constants) -> dict:
-    """The logits of n images on the tiles each primitive may reach, their layout `tiles`,
-    and 1 - coverage keep_all (n, P') per slot: 1 - coverage = prod_k (1 - sigmoid(z_k)).
+    """The logits of n images on the tiles each solid may reach, their layout `tiles`, and
+    1 - coverage keep_all (n, P') per slot: 1 - coverage = prod_k (1 - sigmoid(z_k)).
 
-    From _CULL_FROM images on, a primitive is skipped on a tile where a bound proves every
-    logit clamped at -_MAX_LOGIT (coverage < 1e-17), so the image is the same either way.
+    From _CULL_FROM images on, a solid is skipped on a tile where a bound proves every logit
+    clamped at -_MAX_LOGIT (coverage < 1e-17), so the image is the same either way.
     """
     cull = x.p0.shape[0] >= _CULL_FROM
     tiles = layouts.tiled if cull else layouts.whole
     cap, ell = _capsule_planes(x, tiles, k, cull), _ellipsoid_planes(x, tiles, k, cull)
-    for q in (cap, ell):
-        q["sigmoid"] = torch.sigmoid(q["z"])
-    return dict(cap=cap, ell=ell, tiles=tiles,
-                keep_all=cap["sel"].keep(cap["sigmoid"]).mul_(ell["sel"].keep(ell["sigmoid"])))
+    joined = _Joined(cap["sel"], ell["sel"])
+    q = _logits(joined.cat(cap.pop("sd"), ell.pop("sd")), joined.cat(cap["t"], ell["t"]), k)
+    q["sigmoid"] = torch.sigmoid(q["z"])
+    return dict(cap=cap, ell=ell, tiles=tiles, joined=joined, logits=q, keep_all=joined.keep(q["sigmoid"]))
 
 
 def _image(keep_all: torch.Tensor, tiles: _Tiles, k: _Constants) -> torch.Tensor:
@@ -426,12 +455,11 @@ def _image(keep_all: torch.Tensor, tiles: _Tiles, k: _Constants) -> torch.Tensor
     return torch.rsub(image, 1).mul_(k.arm - k.background).add_(k.background)
 
 
-def _capsule_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
-    """d loss / d p0 and u (n, K, 3), from d loss / d z over sigmoid(z) per slot (n, P')."""
+def _capsule_backward(g_sd: torch.Tensor, g_t: torch.Tensor, x: _Inputs, tiles: _Tiles, q: dict):
+    """d loss / d p0 and u (n, K, 3), from d loss / d sd and d loss / d t on the capsules' rows."""
     n, nk = x.p0.shape[:2]
     sel = q["sel"]
-    g_z = sel.per_slot(g_slot) * q["sigmoid"]
-    g_e, g_b, g_f, g_c, g_pp = _segment_distance_backward(*_logits_backward(g_z, q, k), q)
+    g_e, g_b, g_f, g_c, g_pp = _segment_distance_backward(g_sd, g_t, q)
     # e = d.p0, b = d.u per slot; f = u.p0, c = u.u, pp = p0.p0 per capsule.
     g_ed, g_bd = (sel.to_dense(g) @ tiles.d.T for g in (g_e, g_b))  # (n, K, 3)
     g_f, g_c, g_pp = (sel.sum_per_pair(g.sum(-1)).view(n, nk, 1) for g in (g_f, g_c, g_pp))
@@ -440,10 +468,10 @@ def _capsule_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Const
     return grad_p0, grad_u
 
 
-def _ellipsoid_backward(g_slot: torch.Tensor, x: _Inputs, tiles: _Tiles, k: _Constants, q: dict):
-    """d loss / d m (n, E, 3, 3) and eye (n, E, 3), from d loss / d z over sigmoid(z) per slot."""
+def _ellipsoid_backward(g_se: torch.Tensor, g_te: torch.Tensor, x: _Inputs, tiles: _Tiles, q: dict):
+    """d loss / d m (n, E, 3, 3) and eye (n, E, 3), from d loss / d sd and d loss / d t on the
+    ellipsoids' rows."""
     sel = q["sel"]
-    g_se, g_te = _logits_backward(sel.per_slot(g_slot) * q["sigmoid"], q, k)
     te, du, metric, pc, dd, h, o = q["t"], q["du"], q["metric"], q["pc"], q["dd"], q["h"], q["o"]
     # sd = metric (1 - 1 / du), du^2 = |pc|^2, metric^2 = |diag(axes) pc|^2; g_du2 and g_m2 are
     # twice d loss / d du^2 and d loss / d metric^2, so d loss / d pc = pc (g_du2 + g_m2 axes^2).
@@ -470,7 +498,11 @@ def _chunk_backward(grad_image: torch.Tensor, x: _Inputs, k: _Constants, q: dict
         g_slot[:, tiles.slot] = grad_image
         g_slot.mul_(q["keep_all"])
     g_slot.mul_(k.arm - k.background)
-    return (*_capsule_backward(g_slot, x, tiles, k, q["cap"]), *_ellipsoid_backward(g_slot, x, tiles, k, q["ell"]))
+    joined, logits = q["joined"], q["logits"]
+    g_sd, g_t = _logits_backward(joined.per_slot(g_slot) * logits["sigmoid"], logits, k)
+    (g_sd_cap, g_sd_ell), (g_t_cap, g_t_ell) = joined.split(g_sd), joined.split(g_t)
+    return (*_capsule_backward(g_sd_cap, g_t_cap, x, tiles, q["cap"]),
+            *_ellipsoid_backward(g_sd_ell, g_t_ell, x, tiles, q["ell"]))
 
 
 def shade_forward(x: _Inputs, layouts: _Layouts, k: _Constants, keep: bool) -> tuple[torch.Tensor, list]:

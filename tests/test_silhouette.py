@@ -366,7 +366,7 @@ def test_tile_culling_changes_nothing():
     k = soft_silhouette._Constants(s.sharpness / m.camera.pixel_angle, m.camera.near, s.depth_softness,
                                    s.background, s.arm, s.batch_chunk, s.recompute)
     x = soft_silhouette._Inputs(caps.start, caps.axis, ells.to_unit, ells.eye, caps.radius, ells.semi_axes.square())
-    kept = soft_silhouette._capsule_planes(x, tiles, k, cull=True)["z"].shape[0]
+    kept = soft_silhouette._capsule_planes(x, tiles, k, cull=True)["sd"].shape[0]
     assert kept < 0.5 * caps.start.shape[0] * caps.start.shape[1] * tiles.centre.shape[1]
 
 
@@ -387,7 +387,11 @@ def test_model_gradcheck_float64():
 
 def test_one_node_render_equals_the_composed_parts():
     """The model renders through its parts' kernels in one autograd node; a subclassed part
-    (here a shader that overrides forward) takes the composed path. Same image and gradient."""
+    (here a shader that overrides forward) takes the composed path. Same image and gradient up to
+    the float32 rounding of the constants (the buffers are float32 before `.double()`): the fused
+    path places the solids from the joints' frames with constants folded in float64 and takes
+    the joints' rigid-motion derivatives, the composed one multiplies the link transforms and
+    takes the chain rule through them."""
 
     class ComposedShader(SoftSilhouetteShader):
         def forward(self, *args, **kwargs):
@@ -403,8 +407,8 @@ def test_one_node_render_equals_the_composed_parts():
         ((image - target) ** 2).sum().backward()
         out.append((image.detach(), mu.grad, image.grad_fn.next_functions[0][0].name()))  # under the view
     assert "Render" in out[0][2] and "Render" not in out[1][2]
-    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-12)
-    assert torch.allclose(out[0][1], out[1][1], rtol=1e-10, atol=1e-10)
+    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-6)
+    assert torch.allclose(out[0][1], out[1][1], rtol=0, atol=1e-6 * out[1][1].abs().max().item())
     assert out[0][1].abs().max() > 1e-3
 
 
