@@ -177,7 +177,7 @@ def _place_anchored(joints: torch.Tensor, model: SilhouetteModel):
     pts = top.index_select(1, model.capsule_anchors) @ model.anchored_points.to(dtype)  # (B, K, 3, 2)
     pose = top.index_select(1, model.ellipsoid_anchors)  # (B, E, 3, 4)
     to_unit = model.anchored_to_unit.to(dtype) @ pose[..., :3].transpose(-1, -2)
-    eye = -(to_unit @ pose[..., 3:])[..., 0] - model.anchored_offset.to(dtype)
+    eye = (to_unit @ pose[..., 3:])[..., 0].neg_().sub_(model.anchored_offset.to(dtype))
     return pts[..., 0], pts[..., 1], to_unit, eye
 
 

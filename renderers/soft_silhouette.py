@@ -158,6 +158,7 @@ class _Tiles(NamedTuple):
     spread: torch.Tensor
     slot: torch.Tensor | None
     size: int
+    dt: torch.Tensor  # (P', 3) d transposed, a view (the layout matrix products take fastest)
 
 
 class _Layouts(NamedTuple):
@@ -185,8 +186,9 @@ def _make_tiles(rays: torch.Tensor, size: int, dtype: torch.dtype) -> _Tiles:
     centre = per_tile.mean(-1)
     centre = centre / centre.norm(dim=-1, keepdim=True)
     spread = (per_tile - centre[..., None]).norm(dim=1).amax(-1)
-    return _Tiles(per_tile.transpose(0, 1).reshape(3, -1).to(dtype).contiguous(), centre.T.to(dtype).contiguous(),
-                  spread.to(dtype)[None], None if (th, tw) == (h, w) else slot.to(rays.device), th * tw)
+    d = per_tile.transpose(0, 1).reshape(3, -1).to(dtype).contiguous()
+    return _Tiles(d, centre.T.to(dtype).contiguous(), spread.to(dtype)[None],
+                  None if (th, tw) == (h, w) else slot.to(rays.device), th * tw, d.T)
 
 
 class _Inputs(NamedTuple):
@@ -203,7 +205,7 @@ class _Inputs(NamedTuple):
         return self._replace(p0=self.p0[sl], u=self.u[sl], m=self.m[sl], eye=self.eye[sl])
 
 
-def _segment_distance(e, b, f, c, pp, radius) -> dict:
+def _segment_distance(e, b, f, c, pp, radius, out: tuple | None = None) -> dict:
     """Signed distance sd between lines t d and capsules p0 + s u (s in [0, 1]) of radius r,
     and the depth t of the line's closest point, from the products e = d.p0, b = d.u
     (per pixel) and f = u.p0, c = u.u, pp = p0.p0, radius (per capsule, broadcast against e).
@@ -211,14 +213,16 @@ def _segment_distance(e, b, f, c, pp, radius) -> dict:
     The optimal s minimises |p0 + s u|^2 - (e + s b)^2 on [0, 1]; then t = e + s b and the
     squared distance is |p0 + s u|^2 - t^2. Returns sd, t and the intermediates of the backward
     pass. (The closest points with t < 0 are removed by the depth penalty of _logits.)
+    `out`: tensors (sd, t) to write sd and t into.
     """
+    sd_out, t_out = out or (None, None)
     den = torch.addcmul(c, b, b, value=-1).clamp_min_(_EPS_DEN)  # |u x d|^2
     s_raw = torch.addcmul(-f, b, e).div_(den)
     s = s_raw.clamp(0.0, 1.0)
-    t = torch.addcmul(e, s, b)
+    t = torch.addcmul(e, s, b, out=t_out)
     d2 = torch.addcmul(pp, s, torch.addcmul(2 * f, s, c)).addcmul_(t, t, value=-1)
     dist = d2.clamp_min_(_EPS_SQ).sqrt_()
-    return dict(sd=dist - radius, t=t, e=e, b=b, den=den, s_raw=s_raw, s=s, dist=dist)
+    return dict(sd=torch.sub(dist, radius, out=sd_out), t=t, e=e, b=b, den=den, s_raw=s_raw, s=s, dist=dist)
 
 
 def _segment_distance_backward(g_sd, g_t, q: dict):
@@ -329,37 +333,40 @@ class _Selection:
         return values.new_zeros(self.n * self.j, *values.shape[1:]).index_add_(0, self.row, values)
 
 
-def _capsule_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dict:
-    """Signed distances and depths of the capsules on their rows, with what the backward pass reuses.
+def _capsule_selection(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> tuple[_Selection, tuple]:
+    """The capsules' rows, and their products f = u.p0, c = u.u, pp = p0.p0 (n, K, 1).
 
     Culling: a ray d within chord delta of the tile's centre ray passes at least sd_c - R delta
     from a capsule (sd_c: the centre ray's distance, R: the capsule's farthest point from the
     camera), and its closest point lies at a depth of at most R.
     """
     n, nk = x.p0.shape[:2]
-    f = (x.u * x.p0).sum(-1, keepdim=True)  # (n, K, 1)
+    f = (x.u * x.p0).sum(-1, keepdim=True)
     c = (x.u * x.u).sum(-1, keepdim=True)
     pp = (x.p0 * x.p0).sum(-1, keepdim=True)
-    radius = x.radius[:, None]
     culled = None
     if cull:
         eb = torch.cat([x.p0, x.u], dim=1) @ tiles.centre  # (n, 2K, T)
-        sd_c = _segment_distance(eb[:, :nk], eb[:, nk:], f, c, pp, radius)["sd"]
+        sd_c = _segment_distance(eb[:, :nk], eb[:, nk:], f, c, pp, x.radius[:, None])["sd"]
         reach = torch.maximum(pp, (x.p0 + x.u).square().sum(-1, keepdim=True)).sqrt_()  # R, (n, K, 1)
         culled = _culled(torch.addcmul(sd_c, reach, tiles.spread, value=-1), reach, k)
-    sel = _Selection(n, nk, tiles, culled)
+    return _Selection(n, nk, tiles, culled), (f, c, pp)
+
+
+def _capsule_planes(x: _Inputs, tiles: _Tiles, sel: _Selection, products: tuple, out: tuple) -> dict:
+    """Signed distances and depths of the capsules on their rows, written into `out` (sd, t),
+    with what the backward pass reuses."""
+    f, c, pp = products
     q = _segment_distance(sel.dense(x.p0 @ tiles.d), sel.dense(x.u @ tiles.d), sel.per_pair(f.view(-1, 1)),
-                          sel.per_pair(c.view(-1, 1)), sel.per_pair(pp.view(-1, 1)), sel.per_primitive(radius))
+                          sel.per_pair(c.view(-1, 1)), sel.per_pair(pp.view(-1, 1)),
+                          sel.per_primitive(x.radius[:, None]), out)
     q["sel"] = sel
     return q
 
 
-def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> dict:
-    """Signed distances and depths of the ellipsoids on their rows, with what the backward pass reuses.
+def _ellipsoid_selection(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> _Selection:
+    """The ellipsoids' rows.
 
-    In unit space the ray is o + t D (D = M d), closest to the centre at t = -o.D / D.D, in
-    pc = o + t D: unit distance du = |pc|, and metric = |diag(axes) pc| maps it back to metres
-    (sums of squares, free of cancellation); sd = metric (1 - 1 / du).
     Culling: with semi-axes a_min..a_max and the centre c at distance delta from the ray's line
     (delta >= delta_c - |c| chord, as for capsules), du >= delta / a_max; the closest point
     t d = c + R diag(axes) pc gives t <= |c| + metric, and metric >= a_min du, so
@@ -377,59 +384,76 @@ def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, k: _Constants, cull: bool) -> d
         delta = torch.addcmul(cc, along, along, value=-1).clamp_min_(0).sqrt_()
         du = torch.addcmul(delta, reach, tiles.spread, value=-1).div_(a_max)
         culled = _culled(du.sub(1).mul_(a_min), torch.addcmul(reach, a_min, du), k)
-    sel = _Selection(n, ne, tiles, culled)
+    return _Selection(n, ne, tiles, culled)
+
+
+def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, sel: _Selection, out: tuple) -> dict:
+    """Signed distances and depths of the ellipsoids on their rows, written into `out` (sd, t),
+    with what the backward pass reuses.
+
+    In unit space the ray is o + t D (D = M d), closest to the centre at t = -o.D / D.D, in
+    pc = o + t D: unit distance du = |pc|, and metric = |diag(axes) pc| maps it back to metres
+    (sums of squares, free of cancellation); sd = metric (1 - 1 / du).
+    """
     dd = sel.dense3(x.m @ tiles.d)  # (rows, 3, slots)
     o = sel.per_pair(x.eye.reshape(-1, 3))[..., None]  # (rows, 3, 1)
     axes2 = sel.per_primitive(x.axes2)[..., None]
     h = (dd * dd).sum(1)
-    te = torch.div((o * dd).sum(1), h).neg_()
+    te = torch.div((o * dd).sum(1), h, out=out[1]).neg_()
     pc = torch.addcmul(o, te[:, None], dd)
     pc2 = pc * pc
     du = pc2.sum(1).clamp_min_(_EPS_SQ).sqrt_()
     metric = (pc2 * axes2).sum(1).clamp_min_(_EPS_SQ).sqrt_()
-    return dict(sd=metric - metric / du, t=te, dd=dd, o=o, axes2=axes2, h=h, pc=pc, du=du, metric=metric, sel=sel)
+    torch.sub(metric, metric / du, out=out[0])
+    return dict(t=te, dd=dd, o=o, axes2=axes2, h=h, pc=pc, du=du, metric=metric, sel=sel)
 
 
 class _Joined:
-    """The rows of the capsules followed by those of the ellipsoids, so that the logits, the
-    sigmoid and the product over primitives run once over all solids.
+    """One (rows, slots) plane over all solids, the capsules' rows first, so that the logits, the
+    sigmoid and the product over solids run once: the capsules and ellipsoids write their signed
+    distances and depths into `sd` and `t` (views of the rows `cap_rows`, `ell_rows`)."""
 
-    Without culling the rows are concatenated per image ((n, K + E, P') planes); with culling
-    they are stacked (rows, S) with their slots concatenated.
-    """
-
-    def __init__(self, cap: _Selection, ell: _Selection):
+    def __init__(self, cap: _Selection, ell: _Selection, like: torch.Tensor):
         self.cap, self.ell = cap, ell
         self.dense = cap.index is None
-        if not self.dense:
+        if self.dense:
+            self.split_at, width = cap.n * cap.j, cap.t * cap.s
+            rows = self.split_at + ell.n * ell.j
+        else:
             self.slots = torch.cat([cap.slots, ell.slots])
-            self.rows = cap.slots.shape[0]
-
-    def cat(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        if not self.dense:
-            return torch.cat([a, b])
-        c, p = self.cap, a.shape[-1]
-        return torch.cat([a.view(c.n, c.j, p), b.view(c.n, self.ell.j, p)], 1).view(-1, p)
+            self.split_at, width, rows = cap.slots.shape[0], cap.s, self.slots.shape[0]
+        self.sd = like.new_empty(rows, width)
+        self.t = like.new_empty(rows, width)
 
     def split(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if not self.dense:
-            return v[:self.rows], v[self.rows:]
-        c, p = self.cap, v.shape[-1]
-        v = v.view(c.n, c.j + self.ell.j, p)
-        return v[:, :c.j].reshape(-1, p), v[:, c.j:].reshape(-1, p)
+        """(rows, slots) -> the capsules' and the ellipsoids' rows (views)."""
+        return v[:self.split_at], v[self.split_at:]
 
-    def per_slot(self, v: torch.Tensor) -> torch.Tensor:
-        """(n, P') per image -> (rows, slots)."""
-        c = self.cap
+    def cap_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.sd[:self.split_at], self.t[:self.split_at]
+
+    def ell_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.sd[self.split_at:], self.t[self.split_at:]
+
+    def times_slot(self, v: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """values (rows, slots) times v (n, P') per image, each row by its own slots."""
         if not self.dense:
-            return v.view(-1, c.s)[self.slots]
-        return v[:, None].expand(c.n, c.j + self.ell.j, -1).reshape(-1, v.shape[-1])
+            return v.view(-1, self.cap.s)[self.slots].mul_(values)
+        out = torch.empty_like(values)
+        c, e, p = self.cap, self.ell, v.shape[-1]
+        a, b = self.split(out)
+        va, vb = self.split(values)
+        torch.mul(va.view(c.n, c.j, p), v[:, None], out=a.view(c.n, c.j, p))
+        torch.mul(vb.view(e.n, e.j, p), v[:, None], out=b.view(e.n, e.j, p))
+        return out
 
     def keep(self, coverage: torch.Tensor) -> torch.Tensor:
         """prod over solids of (1 - coverage) per slot, (n, P'), from the rows' coverages."""
-        c = self.cap
+        c, e = self.cap, self.ell
         if self.dense:
-            return torch.rsub(coverage, 1).view(c.n, c.j + self.ell.j, coverage.shape[-1]).prod(1)
+            a, b = self.split(torch.rsub(coverage, 1))
+            p = coverage.shape[-1]
+            return a.view(c.n, c.j, p).prod(1).mul_(b.view(e.n, e.j, p).prod(1))
         log_keep = coverage.new_zeros(c.n * c.t, c.s).index_add_(0, self.slots, torch.log1p(-coverage))
         return log_keep.exp_().view(c.n, c.t * c.s)
 
@@ -443,16 +467,19 @@ def _planes(x: _Inputs, layouts: _Layouts, k: _Constants) -> dict:
     """
     cull = x.p0.shape[0] >= _CULL_FROM
     tiles = layouts.tiled if cull else layouts.whole
-    cap, ell = _capsule_planes(x, tiles, k, cull), _ellipsoid_planes(x, tiles, k, cull)
-    joined = _Joined(cap["sel"], ell["sel"])
-    q = _logits(joined.cat(cap.pop("sd"), ell.pop("sd")), joined.cat(cap["t"], ell["t"]), k)
+    cap_sel, products = _capsule_selection(x, tiles, k, cull)
+    joined = _Joined(cap_sel, _ellipsoid_selection(x, tiles, k, cull), x.p0)
+    cap = _capsule_planes(x, tiles, cap_sel, products, joined.cap_rows())
+    ell = _ellipsoid_planes(x, tiles, joined.ell, joined.ell_rows())
+    q = _logits(joined.sd, joined.t, k)
     q["sigmoid"] = torch.sigmoid(q["z"])
     return dict(cap=cap, ell=ell, tiles=tiles, joined=joined, logits=q, keep_all=joined.keep(q["sigmoid"]))
 
 
 def _image(keep_all: torch.Tensor, tiles: _Tiles, k: _Constants) -> torch.Tensor:
+    """background + (arm - background) (1 - keep_all), in the image's pixel order."""
     image = keep_all if tiles.slot is None else keep_all[:, tiles.slot]
-    return torch.rsub(image, 1).mul_(k.arm - k.background).add_(k.background)
+    return image.mul(k.background - k.arm).add_(k.arm)
 
 
 def _capsule_backward(g_sd: torch.Tensor, g_t: torch.Tensor, x: _Inputs, tiles: _Tiles, q: dict):
@@ -461,7 +488,7 @@ def _capsule_backward(g_sd: torch.Tensor, g_t: torch.Tensor, x: _Inputs, tiles: 
     sel = q["sel"]
     g_e, g_b, g_f, g_c, g_pp = _segment_distance_backward(g_sd, g_t, q)
     # e = d.p0, b = d.u per slot; f = u.p0, c = u.u, pp = p0.p0 per capsule.
-    g_ed, g_bd = (sel.to_dense(g) @ tiles.d.T for g in (g_e, g_b))  # (n, K, 3)
+    g_ed, g_bd = (sel.to_dense(g) @ tiles.dt for g in (g_e, g_b))  # (n, K, 3)
     g_f, g_c, g_pp = (sel.sum_per_pair(g.sum(-1)).view(n, nk, 1) for g in (g_f, g_c, g_pp))
     grad_p0 = torch.addcmul(g_ed, g_f, x.u).addcmul_(g_pp, x.p0, value=2)
     grad_u = torch.addcmul(g_bd, g_f, x.p0).addcmul_(g_c, x.u, value=2)
@@ -481,7 +508,7 @@ def _ellipsoid_backward(g_se: torch.Tensor, g_te: torch.Tensor, x: _Inputs, tile
     r = (g_te + (g_pc * dd).sum(1)).div_(h)[:, None]  # d loss / d t over h
     te = te[:, None]
     g_dd = torch.addcmul(te * g_pc, r * te, dd, value=-2).sub_(r * o)
-    grad_m = sel.to_dense(g_dd) @ tiles.d.T  # (n, E, 3, 3)
+    grad_m = sel.to_dense(g_dd) @ tiles.dt  # (n, E, 3, 3)
     grad_eye = sel.sum_per_pair((g_pc - r * dd).sum(-1)).view_as(x.eye)
     return grad_m, grad_eye
 
@@ -499,7 +526,7 @@ def _chunk_backward(grad_image: torch.Tensor, x: _Inputs, k: _Constants, q: dict
         g_slot.mul_(q["keep_all"])
     g_slot.mul_(k.arm - k.background)
     joined, logits = q["joined"], q["logits"]
-    g_sd, g_t = _logits_backward(joined.per_slot(g_slot) * logits["sigmoid"], logits, k)
+    g_sd, g_t = _logits_backward(joined.times_slot(g_slot, logits["sigmoid"]), logits, k)
     (g_sd_cap, g_sd_ell), (g_t_cap, g_t_ell) = joined.split(g_sd), joined.split(g_t)
     return (*_capsule_backward(g_sd_cap, g_t_cap, x, tiles, q["cap"]),
             *_ellipsoid_backward(g_sd_ell, g_t_ell, x, tiles, q["ell"]))

@@ -366,7 +366,7 @@ def test_tile_culling_changes_nothing():
     k = soft_silhouette._Constants(s.sharpness / m.camera.pixel_angle, m.camera.near, s.depth_softness,
                                    s.background, s.arm, s.batch_chunk, s.recompute)
     x = soft_silhouette._Inputs(caps.start, caps.axis, ells.to_unit, ells.eye, caps.radius, ells.semi_axes.square())
-    kept = soft_silhouette._capsule_planes(x, tiles, k, cull=True)["sd"].shape[0]
+    kept = soft_silhouette._capsule_selection(x, tiles, k, cull=True)[0].index[0].numel()
     assert kept < 0.5 * caps.start.shape[0] * caps.start.shape[1] * tiles.centre.shape[1]
 
 
