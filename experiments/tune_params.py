@@ -49,6 +49,8 @@ def main(argv=None):
     ap.add_argument("--k", nargs="+", type=float, default=[None], help="belief gains K to try")
     ap.add_argument("--jacobian-tol", type=float, default=0.0,
                     help="action, newton: Jacobian reuse tolerance (rad; see ActiveInferenceAgent; default: %(default)s)")
+    ap.add_argument("--action-error", choices=("goal", "prediction"), default="goal",
+                    help="action: what the action descends (see ActiveInferenceAgent; default: %(default)s)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -85,7 +87,8 @@ def main(argv=None):
             score = f"MAE {s['mean_mae_deg']:.3f} deg, within 1 deg {s['within_1deg']:.0%}"
         else:
             r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method,
-                           jacobian_tol=args.jacobian_tol if method == "newton" else 0.0)
+                           jacobian_tol=args.jacobian_tol if method == "newton" else 0.0,
+                           action_error=args.action_error)
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0

@@ -19,9 +19,8 @@ import numpy as np
 import torch
 
 from .free_energy import (action_derivative, adapt_sigma_v, attractor_term, belief_derivative, clip_action,
-                          euler_step, gate_command, jacobian_forward, mean_squared, metric_solve, solve_metric,
-                          perception_term, predict_with_graph,
-                          prediction_error, to_normalized)
+                          euler_step, error_to_goal, gate_command, jacobian_forward, mean_squared, metric_solve,
+                          perception_term, predict_with_graph, prediction_error, solve_metric, to_normalized)
 from .inference_params import InferenceParams
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
                          eval_mode, gradient_scale, joint_bounds)
@@ -45,6 +44,9 @@ class AgentStep:
     failed: torch.Tensor
 
 
+ACTION_ERRORS = ("prediction", "goal")
+
+
 class ActiveInferenceAgent:
     """PixelAI's perception-and-action loop for B independent trials.
 
@@ -63,13 +65,21 @@ class ActiveInferenceAgent:
     the gradients J^T e_v and J^T (rho - g) stay exact (backward passes on the step's single
     forward pass), so the fixed points are those of the full Newton update. The Jacobian costs
     about 2n forward passes, the backward passes about two; 0 (default) takes J at every step.
+    action_error: what the action descends. "prediction" (the paper): e_v = x - g(mu), so the arm
+    follows the belief, which the attractor pulls toward the goal; e_v also holds the model's
+    own error at the belief, x(mu) - g(mu), which drives the arm too (at the start, when the
+    belief is at the arm, it is all the drive there is) and changes as the belief moves. "goal"
+    (an extension): e_rho = x - rho, the observation's error to the goal image, with the
+    Jacobian dg/dmu at the belief and the same clip, metric and gains: the model enters only
+    through its Jacobian, and an arm whose view is the goal image is not moved. With a small
+    K both settle where dg/dmu^T (x - rho) = 0. Without a goal image both are the paper's action.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
 
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
-                 max_step: float = 0.05):
+                 max_step: float = 0.05, action_error: str = "prediction"):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -80,6 +90,9 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected jacobian_tol only with method='newton'; got method={method!r}")
         if not (math.isfinite(max_step) and max_step > 0):
             raise ValueError(f"Expected max_step > 0 (rad); got {max_step}")
+        if action_error not in ACTION_ERRORS:
+            raise ValueError(f"Expected action_error in {ACTION_ERRORS}; got {action_error!r}")
+        self.action_error = action_error
         self.method = method
         self.jacobian_tol = jacobian_tol
         self.max_step = max_step
@@ -151,23 +164,32 @@ class ActiveInferenceAgent:
                 sigma, adapted = adapt_sigma_v(live(self.sigma_v), live(self.adapted), err, p.gamma,
                                                p.error_threshold)
                 with_attractor = goal is not None and p.beta > 0
+                e_rho = error_to_goal(x, goal) if goal is not None and self.action_error == "goal" else None
+                more = e_rho is not None  # a third product on the same graph follows
                 if self.method == "newton":
                     if reuse:
-                        shift = solve_metric(jac, perception_term(g, leaf, e_v, 1.0, retain_graph=with_attractor))
-                        pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0)) if with_attractor else None
+                        shift = solve_metric(jac, perception_term(g, leaf, e_v, 1.0,
+                                                                  retain_graph=with_attractor or more))
+                        pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0, retain_graph=more)) \
+                            if with_attractor else None
+                        drive = None if e_rho is None else solve_metric(jac, perception_term(g, leaf, e_rho, 1.0))
                     else:
                         shift = metric_solve(jac, e_v)
                         pull = metric_solve(jac, goal - g) if with_attractor else None
+                        drive = None if e_rho is None else metric_solve(jac, e_rho)
                     term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
                     attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
+                    act = term if drive is None else drive.clamp(-self.max_step, self.max_step) / sigma[:, None]
                 else:
-                    term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor)
-                    attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu) if with_attractor else None
+                    term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor or more)
+                    attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu, retain_graph=more) \
+                        if with_attractor else None
+                    act = term if e_rho is None else perception_term(g, leaf, e_rho, sigma)
             if self._scale is not None:
-                term = to_normalized(term, self._scale)
+                term, act = to_normalized(term, self._scale), to_normalized(act, self._scale)
                 attr = None if attr is None else to_normalized(attr, self._scale)
             new_mu = euler_step(mu, belief_derivative(term, attr, p.k), p.dt)
-            a_dot = action_derivative(term, p.dt, gate_command(a, p.dt, p.min_command), p.action_damping)
+            a_dot = action_derivative(act, p.dt, gate_command(a, p.dt, p.min_command), p.action_damping)
             new_a = clip_action(euler_step(a, a_dot, p.dt), p.action_clip, p.dt)
             bad_mu = ~torch.isfinite(new_mu).all(dim=1)
             bad = bad_mu | ~torch.isfinite(new_a).all(dim=1)

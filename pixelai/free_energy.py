@@ -61,14 +61,21 @@ def perception_term(g: torch.Tensor, mu: torch.Tensor, e_v: torch.Tensor, sigma_
 
 
 def attractor_term(g: torch.Tensor, mu: torch.Tensor, rho: torch.Tensor, beta: float,
-                   sigma_mu: float) -> torch.Tensor:
+                   sigma_mu: float, *, retain_graph: bool = False) -> torch.Tensor:
     """dg/dmu^T beta (rho - g(mu)) / Sigma_mu = -dF_f/dmu (eq:attractor; Alg. 1, lines 10-11), (B, n).
 
     A second vector-Jacobian product on the graph of the same forward pass.
     """
     weight = beta * (rho - g.detach()) / sigma_mu
-    (grad,) = torch.autograd.grad((g * weight).sum(), mu)
+    (grad,) = torch.autograd.grad((g * weight).sum(), mu, retain_graph=retain_graph)
     return grad
+
+
+def error_to_goal(x: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+    """e_rho = x_v - rho (B, C, H, W): the observation's error to the goal image, which the
+    action descends with action_error="goal" (an extension of eq:df_da, ActiveInferenceAgent):
+    a_dot = -(dg/dmu^T Sigma_v^-1 e_rho) dt, dg/dmu standing in for dx/da as in the paper."""
+    return x - rho
 
 
 def to_normalized(term: torch.Tensor, input_scale: torch.Tensor) -> torch.Tensor:

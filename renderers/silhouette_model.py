@@ -37,7 +37,8 @@ class SilhouetteModel(ForwardModel):
 
     forward(mu): mu (B, n) rad in the order of `joint_names` -> (B, 1, H, W) in [0, 1], in mu's
     dtype. The parts' kernels run in one autograd node; a kinematics or shader whose class
-    overrides `forward` is called through it instead (the composed path). Buffers are float32 (``.double()`` for float64 throughout; ``.to(device)`` for CUDA).
+    overrides `forward` is called through it instead (the composed path). Buffers are float32
+    (``.double()`` for float64 arithmetic, on the float32-rounded constants; ``.to(device)`` for CUDA).
     """
 
     def __init__(self, *, geometry: ArmGeometry | None = None, kinematics: ArmKinematics | None = None,
@@ -240,9 +241,11 @@ def _joint_gradient(model: SilhouetteModel, joints: torch.Tensor, x: _Inputs, gr
 
 
 class _Render(torch.autograd.Function):
-    """mu (B, n) -> image (B, P): ArmKinematics, the placement of the solids and the shader's
-    kernel in one node, their backward passes chained. One autograd node instead of three
-    saves the per-node cost (about 50 us each here), which counts at batch 1."""
+    """mu (B, n) -> image (B, P): the rotations' frames of ArmKinematics, the solids placed
+    straight from them and the shader's kernel in one node; backward: the shader's, then the
+    joints' rigid-motion derivatives (_joint_gradient). At batch 1 the cost is mostly the number
+    of small tensor operations, which this path keeps low (one node, no link frames, no 4x4
+    gradients)."""
 
     @staticmethod
     def forward(ctx, mu, model: SilhouetteModel, coverage: bool):

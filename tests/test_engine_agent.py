@@ -275,3 +275,38 @@ def test_newton_displacements_are_limited_to_the_trust_region(max_step):
     torch.testing.assert_close(agent.a, -params.dt * params.dt * shift / params.sigma_v, **tol)
     with pytest.raises(ValueError, match="max_step"):
         ActiveInferenceAgent(model, params, method="newton", max_step=0.0)
+
+
+class WarpedWorldModel(LinearModel):
+    """The world's images: LinearModel plus a pose-dependent pattern the agent's model lacks."""
+
+    def predict(self, mu):
+        pattern = torch.linspace(-1.0, 1.0, 12, dtype=mu.dtype).reshape(1, 1, 3, 4)
+        return super().predict(mu) + 0.05 * torch.sin(6 * mu[:, :1]).reshape(-1, 1, 1, 1) * pattern
+
+
+@pytest.mark.parametrize("method", ["newton", "gradient"])
+def test_goal_action_error_is_driven_by_the_goal_image_alone(method):
+    """With the model wrong about the world, the paper's action (x - g(mu)) is also driven by the
+    model's error at the belief: an arm that starts at its goal is moved away and comes back.
+    action_error="goal" (x - rho) sends nothing while the observation is the goal image; from
+    elsewhere both settle at the goal (with a small K their fixed points coincide)."""
+    if method == "newton":
+        params = InferenceParams(sigma_v=0.05, beta=2.0, k=1e-3, dt=0.05, action_damping=2.0, min_command=0.0)
+    else:
+        params = InferenceParams(sigma_v=1e-3, beta=100.0, k=0.1, dt=0.1, action_damping=1.0, min_command=0.0)
+
+    def run(action_error, q0, steps):
+        agent = ActiveInferenceAgent(LinearModel(), params, method=method, action_error=action_error)
+        return run_closed_loop(agent, [IntegratorWorld(WarpedWorldModel())], q0, GOAL, steps,
+                               mu0=torch.as_tensor(q0[None]))
+
+    assert np.abs(run("goal", GOAL, 100).q - GOAL).max() == 0.0
+    assert np.abs(run("prediction", GOAL, 100).q - GOAL).max() > 1e-3
+    for action_error in ("prediction", "goal"):
+        np.testing.assert_allclose(run(action_error, Q0, 1500).q[-1, 0], GOAL, atol=1e-3)
+
+
+def test_action_error_is_validated():
+    with pytest.raises(ValueError, match="action_error"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, action_error="target")

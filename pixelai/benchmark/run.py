@@ -42,6 +42,8 @@ class BenchmarkConfig:
     hundreds of steps) or "gradient" (the paper's Algorithm 1, thousands of steps).
     jacobian_tol: the action's Jacobian reuse with method "newton" (rad, ActiveInferenceAgent);
     0 takes the Jacobian at every step.
+    action_error: what the action descends (ActiveInferenceAgent): "goal" (the observation's
+    error to the goal image, the project's default) or "prediction" (the paper's x - g(mu)).
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -57,6 +59,7 @@ class BenchmarkConfig:
     chunk: int = 100
     device: str = "cpu"
     jacobian_tol: float = 0.0
+    action_error: str = "goal"
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -72,6 +75,8 @@ class BenchmarkConfig:
         if self.jacobian_tol > 0 and self.method != "newton":
             raise ValueError(f"Expected jacobian_tol only with method 'newton' (it reuses the Newton metric's "
                              f"Jacobian); got jacobian_tol={self.jacobian_tol} with method {self.method!r}")
+        if self.action_error not in ("prediction", "goal"):
+            raise ValueError(f"Expected action_error 'prediction' or 'goal'; got {self.action_error!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -136,6 +141,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
+                         action_error=cfg.action_error,
                          noise_seed=_noise_seed(cfg, level, chunk))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
