@@ -516,3 +516,36 @@ def test_cuda_matches_cpu(model):
     out.sum().backward()
     out_cuda.sum().backward()
     assert torch.allclose(mu.grad, mu_cuda.grad.cpu(), rtol=1e-3, atol=1e-4)
+
+
+def test_fused_path_places_solids_on_constant_frames():
+    """Solids on a link no joint moves (here an extra sphere and ellipsoid on the torso) hang
+    from the fused path's appended identity frame: same image and gradient as the composed path."""
+    from dataclasses import replace
+
+    from renderers.urdf_geometry import Ellipsoid, Sphere
+
+    base = read_geometry()
+    extra = replace(base, spheres=base.spheres + (Sphere("torso", (0.05, 0.10, 0.05), 0.04),),
+                    ellipsoids=base.ellipsoids + (Ellipsoid("torso", (0.06, 0.08, 0.02), ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+                                                            (0.03, 0.02, 0.02), False),))
+    grid = PixelGrid(16, 12, 0, 12, frame=(16, 12))
+
+    class ComposedShader(SoftSilhouetteShader):
+        def forward(self, *args, **kwargs):
+            return super().forward(*args, **kwargs)
+
+    settings = ShaderSettings(sharpness=2.0)
+    fused = SilhouetteModel(geometry=extra, camera=PinholeCamera(grid=grid),
+                            shader=SoftSilhouetteShader(settings)).double()
+    composed = SilhouetteModel(geometry=extra, camera=PinholeCamera(grid=grid), shader=ComposedShader(settings)).double()
+    assert fused._fixed_anchor
+    target = torch.rand(3, 1, 12, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    out = []
+    for m in (fused, composed):
+        mu = torch.tensor(gaussian_poses(3, 5), requires_grad=True)
+        image = m(mu)
+        ((image - target) ** 2).sum().backward()
+        out.append((image.detach(), mu.grad))
+    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-6)
+    assert torch.allclose(out[0][1], out[1][1], rtol=0, atol=1e-6 * out[1][1].abs().max().item())
