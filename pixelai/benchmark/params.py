@@ -11,10 +11,13 @@ belief, beta the attractor's rate (1/s), action_damping its damping (1/s, critic
 Sigma_v = 0.012: 2 sqrt(dt / Sigma_v) = 4.6). Found by
 
     python experiments/tune_params.py --model silhouette --task action --level 1 \
-        --method newton --sigma-v 0.012 0.03 --beta 2 --damping 4.6 --steps 400 --cores 4 --tests-per-core 2
+        --method newton --sigma-v 0.012 0.03 --beta 2 --damping 4.6 --steps 400 --cores 4 --tests-per-core 2 \
+        --action-error prediction
 
 on the tuning set (seed 1): goal error 0.14 deg, 100 % success at Sigma_v 0.012 (0.25 deg, 88 %
-at 0.03). For perception the Newton step does not use Sigma_v, dt or K.
+at 0.03), with the paper's action error; the benchmark's action error x - rho keeps them (README:
+the decoder's tuning-set success with it, and beta and K screened around them). For perception
+the Newton step does not use Sigma_v, dt or K.
 """
 
 from __future__ import annotations
