@@ -385,6 +385,28 @@ def test_model_gradcheck_float64():
         assert torch.autograd.gradcheck(m, (mu,), eps=1e-6, atol=1e-7, rtol=1e-4)
 
 
+class ComposedShader(SoftSilhouetteShader):
+    """A shader whose class overrides forward: the model takes the composed path through it."""
+
+    def forward(self, *args, **kwargs):
+        return super().forward(*args, **kwargs)
+
+
+def _fused_and_composed(fused, composed, poses, *, seed):
+    """(image, gradient, autograd node name) of the two models on the same poses and a seeded
+    target (16x12 grid), asserting the images and gradients agree to float32 rounding."""
+    target = torch.rand(len(poses), 1, 12, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+    out = []
+    for m in (fused, composed):
+        mu = torch.tensor(poses, requires_grad=True)
+        image = m(mu)
+        ((image - target) ** 2).sum().backward()
+        out.append((image.detach(), mu.grad, image.grad_fn.next_functions[0][0].name()))  # under the view
+    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-6)
+    assert torch.allclose(out[0][1], out[1][1], rtol=0, atol=1e-6 * out[1][1].abs().max().item())
+    return out
+
+
 def test_one_node_render_equals_the_composed_parts():
     """The model renders through its parts' kernels in one autograd node; a subclassed part
     (here a shader that overrides forward) takes the composed path. Same image and gradient up to
@@ -392,23 +414,10 @@ def test_one_node_render_equals_the_composed_parts():
     path places the solids from the joints' frames with constants folded in float64 and takes
     the joints' rigid-motion derivatives, the composed one multiplies the link transforms and
     takes the chain rule through them."""
-
-    class ComposedShader(SoftSilhouetteShader):
-        def forward(self, *args, **kwargs):
-            return super().forward(*args, **kwargs)
-
     fused = small_model(sharpness=2.0)
     composed = SilhouetteModel(camera=fused.camera, shader=ComposedShader(fused.shader.settings)).double()
-    target = torch.rand(3, 1, 12, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    out = []
-    for m in (fused, composed):
-        mu = torch.tensor(gaussian_poses(3, 8), requires_grad=True)
-        image = m(mu)
-        ((image - target) ** 2).sum().backward()
-        out.append((image.detach(), mu.grad, image.grad_fn.next_functions[0][0].name()))  # under the view
+    out = _fused_and_composed(fused, composed, gaussian_poses(3, 8), seed=0)
     assert "Render" in out[0][2] and "Render" not in out[1][2]
-    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-6)
-    assert torch.allclose(out[0][1], out[1][1], rtol=0, atol=1e-6 * out[1][1].abs().max().item())
     assert out[0][1].abs().max() > 1e-3
 
 
@@ -530,22 +539,9 @@ def test_fused_path_places_solids_on_constant_frames():
                     ellipsoids=base.ellipsoids + (Ellipsoid("torso", (0.06, 0.08, 0.02), ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
                                                             (0.03, 0.02, 0.02), False),))
     grid = PixelGrid(16, 12, 0, 12, frame=(16, 12))
-
-    class ComposedShader(SoftSilhouetteShader):
-        def forward(self, *args, **kwargs):
-            return super().forward(*args, **kwargs)
-
     settings = ShaderSettings(sharpness=2.0)
     fused = SilhouetteModel(geometry=extra, camera=PinholeCamera(grid=grid),
                             shader=SoftSilhouetteShader(settings)).double()
     composed = SilhouetteModel(geometry=extra, camera=PinholeCamera(grid=grid), shader=ComposedShader(settings)).double()
     assert fused._fixed_anchor
-    target = torch.rand(3, 1, 12, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    out = []
-    for m in (fused, composed):
-        mu = torch.tensor(gaussian_poses(3, 5), requires_grad=True)
-        image = m(mu)
-        ((image - target) ** 2).sum().backward()
-        out.append((image.detach(), mu.grad))
-    assert torch.allclose(out[0][0], out[1][0], rtol=0, atol=1e-6)
-    assert torch.allclose(out[0][1], out[1][1], rtol=0, atol=1e-6 * out[1][1].abs().max().item())
+    _fused_and_composed(fused, composed, gaussian_poses(3, 5), seed=1)
