@@ -75,7 +75,8 @@ class ArmKinematics(torch.nn.Module):
     anchors: per output (links, then the camera) (r, C) with frame = (frame right after rotation
     r) @ C, or (None, C) for a constant frame; axes: (R, 3) each rotation's axis in its own frame
     (both float64 numpy).
-    The constants are float32 buffers like any module's; `.double()` keeps them in float64.
+    The constants are float32 buffers like any module's; `.double()` computes in float64 on
+    those float32-rounded constants.
     """
 
     def __init__(self, links: Sequence[str], *, urdf=None, joint_names: Sequence[str] = JOINT_NAMES,

@@ -158,7 +158,6 @@ class _Tiles(NamedTuple):
     spread: torch.Tensor
     slot: torch.Tensor | None
     size: int
-    dt: torch.Tensor  # (P', 3) d transposed, a view (the layout matrix products take fastest)
 
 
 class _Layouts(NamedTuple):
@@ -186,9 +185,8 @@ def _make_tiles(rays: torch.Tensor, size: int, dtype: torch.dtype) -> _Tiles:
     centre = per_tile.mean(-1)
     centre = centre / centre.norm(dim=-1, keepdim=True)
     spread = (per_tile - centre[..., None]).norm(dim=1).amax(-1)
-    d = per_tile.transpose(0, 1).reshape(3, -1).to(dtype).contiguous()
-    return _Tiles(d, centre.T.to(dtype).contiguous(), spread.to(dtype)[None],
-                  None if (th, tw) == (h, w) else slot.to(rays.device), th * tw, d.T)
+    return _Tiles(per_tile.transpose(0, 1).reshape(3, -1).to(dtype).contiguous(), centre.T.to(dtype).contiguous(),
+                  spread.to(dtype)[None], None if (th, tw) == (h, w) else slot.to(rays.device), th * tw)
 
 
 class _Inputs(NamedTuple):
@@ -411,7 +409,7 @@ def _ellipsoid_planes(x: _Inputs, tiles: _Tiles, sel: _Selection, out: tuple) ->
 class _Joined:
     """One (rows, slots) plane over all solids, the capsules' rows first, so that the logits, the
     sigmoid and the product over solids run once: the capsules and ellipsoids write their signed
-    distances and depths into `sd` and `t` (views of the rows `cap_rows`, `ell_rows`)."""
+    distances and depths into the rows of `sd` and `t` that `split` gives them."""
 
     def __init__(self, cap: _Selection, ell: _Selection, like: torch.Tensor):
         self.cap, self.ell = cap, ell
@@ -428,12 +426,6 @@ class _Joined:
     def split(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(rows, slots) -> the capsules' and the ellipsoids' rows (views)."""
         return v[:self.split_at], v[self.split_at:]
-
-    def cap_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.sd[:self.split_at], self.t[:self.split_at]
-
-    def ell_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.sd[self.split_at:], self.t[self.split_at:]
 
     def times_slot(self, v: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """values (rows, slots) times v (n, P') per image, each row by its own slots."""
@@ -469,8 +461,9 @@ def _planes(x: _Inputs, layouts: _Layouts, k: _Constants) -> dict:
     tiles = layouts.tiled if cull else layouts.whole
     cap_sel, products = _capsule_selection(x, tiles, k, cull)
     joined = _Joined(cap_sel, _ellipsoid_selection(x, tiles, k, cull), x.p0)
-    cap = _capsule_planes(x, tiles, cap_sel, products, joined.cap_rows())
-    ell = _ellipsoid_planes(x, tiles, joined.ell, joined.ell_rows())
+    (sd_cap, sd_ell), (t_cap, t_ell) = joined.split(joined.sd), joined.split(joined.t)
+    cap = _capsule_planes(x, tiles, cap_sel, products, (sd_cap, t_cap))
+    ell = _ellipsoid_planes(x, tiles, joined.ell, (sd_ell, t_ell))
     q = _logits(joined.sd, joined.t, k)
     q["sigmoid"] = torch.sigmoid(q["z"])
     return dict(cap=cap, ell=ell, tiles=tiles, joined=joined, logits=q, keep_all=joined.keep(q["sigmoid"]))
@@ -488,7 +481,7 @@ def _capsule_backward(g_sd: torch.Tensor, g_t: torch.Tensor, x: _Inputs, tiles: 
     sel = q["sel"]
     g_e, g_b, g_f, g_c, g_pp = _segment_distance_backward(g_sd, g_t, q)
     # e = d.p0, b = d.u per slot; f = u.p0, c = u.u, pp = p0.p0 per capsule.
-    g_ed, g_bd = (sel.to_dense(g) @ tiles.dt for g in (g_e, g_b))  # (n, K, 3)
+    g_ed, g_bd = (sel.to_dense(g) @ tiles.d.T for g in (g_e, g_b))  # (n, K, 3)
     g_f, g_c, g_pp = (sel.sum_per_pair(g.sum(-1)).view(n, nk, 1) for g in (g_f, g_c, g_pp))
     grad_p0 = torch.addcmul(g_ed, g_f, x.u).addcmul_(g_pp, x.p0, value=2)
     grad_u = torch.addcmul(g_bd, g_f, x.p0).addcmul_(g_c, x.u, value=2)
@@ -508,7 +501,7 @@ def _ellipsoid_backward(g_se: torch.Tensor, g_te: torch.Tensor, x: _Inputs, tile
     r = (g_te + (g_pc * dd).sum(1)).div_(h)[:, None]  # d loss / d t over h
     te = te[:, None]
     g_dd = torch.addcmul(te * g_pc, r * te, dd, value=-2).sub_(r * o)
-    grad_m = sel.to_dense(g_dd) @ tiles.dt  # (n, E, 3, 3)
+    grad_m = sel.to_dense(g_dd) @ tiles.d.T  # (n, E, 3, 3)
     grad_eye = sel.sum_per_pair((g_pc - r * dd).sum(-1)).view_as(x.eye)
     return grad_m, grad_eye
 
