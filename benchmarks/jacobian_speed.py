@@ -6,8 +6,12 @@
 For the convolutional decoder, times `ConvDecoder.jacobian(mu)` (the tangents carried through
 the layers by hand) and the forward-mode AD pass that `pixelai.free_energy.jacobian_forward`
 takes for a model without one (`use_own=False`), interleaved, on seeded poses near the
-authors' Gaussian mean; prints the median of each, their ratio and the largest difference
-between the two Jacobians (float32), and saves JSON.
+authors' Gaussian mean; prints the median of each, their ratio, the largest difference
+between the two Jacobians (float32) and how many entries differ by more than 1e-3, and saves
+JSON. The own pass computes the activations with channels-last convolutions, so where a ReLU's
+input lies within float32 rounding of its kink the two passes may take different one-sided
+derivatives there: a few entries of one trial then differ by O(1), which float64 (where both
+agree to 1e-12, tests/test_conv_decoder.py) does not show.
 """
 
 from __future__ import annotations
@@ -57,12 +61,14 @@ def main(argv=None) -> dict:
                 fn()
                 times[name].append(time.perf_counter() - start)
         med = {name: 1e3 * statistics.median(t) for name, t in times.items()}
-        diff = float((results["own jacobian"] - results["forward AD"]).abs().max())
+        gap = (results["own jacobian"] - results["forward AD"]).abs()
+        diff, over = float(gap.max()), int((gap > 1e-3).sum())
         report["batches"][str(b)] = {"median_ms": med, "forward_ad_over_own": med["forward AD"] / med["own jacobian"],
-                                     "max_abs_difference": diff,
+                                     "max_abs_difference": diff, "entries_over_1e-3": over, "entries": gap.numel(),
                                      "max_abs_jacobian": float(results["forward AD"].abs().max())}
         print(f"batch {b:4d}: own jacobian {med['own jacobian']:8.1f} ms, forward AD {med['forward AD']:8.1f} ms "
-              f"({med['forward AD'] / med['own jacobian']:.2f}x), max difference {diff:.2e}")
+              f"({med['forward AD'] / med['own jacobian']:.2f}x), max difference {diff:.2e} "
+              f"({over} of {gap.numel()} entries over 1e-3)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_text(args.out, json.dumps(report, indent=2))
     print(f"wrote {args.out}")

@@ -71,7 +71,10 @@ class ConvDecoder(ForwardModel):
         One pass that carries the n tangents d h / d mu_j beside the activations h through every
         layer (forward-mode differentiation written out: the linear layers without their bias,
         ReLU and sigmoid by their derivative at h), about twice as fast as torch's forward AD on
-        this network. Eval mode only (dropout is the identity there).
+        this network. The feature maps are channels-last and the one-channel output layer runs as
+        its sub-pixel convolution (`_subpixel_transpose`), which CPU convolutions do faster here
+        (`benchmarks/engine_speed.py`); the values equal the module's up to float rounding.
+        Eval mode only (dropout is the identity there).
         """
         if self.training:
             raise ValueError("Expected the decoder in eval mode for jacobian(); got training mode (call .eval())")
@@ -86,9 +89,13 @@ class ConvDecoder(ForwardModel):
 
             for layer in (*self.ff_layers, None, *self.conv_layers):
                 if layer is None:
-                    h, t = h.view(-1, 16, 7, 10), t.view(-1, 16, 7, 10)
+                    h, t = (v.view(-1, 16, 7, 10).contiguous(memory_format=torch.channels_last) for v in (h, t))
                 elif isinstance(layer, nn.Linear):
                     h, t = layer(h), nn.functional.linear(t, layer.weight)
+                elif isinstance(layer, nn.ConvTranspose2d) and layer.out_channels == 1:
+                    kernel = _subpixel_kernel(layer.weight)
+                    h = _subpixel_transpose(h, kernel, layer.bias)
+                    t = _subpixel_transpose(t, kernel, None)
                 elif isinstance(layer, nn.ConvTranspose2d):
                     h = layer(h)
                     t = nn.functional.conv_transpose2d(t, layer.weight, None, layer.stride, layer.padding,
@@ -104,7 +111,7 @@ class ConvDecoder(ForwardModel):
                     t = chain(h * (1 - h))
                 elif not isinstance(layer, nn.Dropout):
                     raise TypeError(f"Expected the decoder's layer types; got {type(layer).__name__}")
-        return h.flatten(1).to(mu.dtype), t.view(b, n, -1).transpose(1, 2).to(mu.dtype)
+        return h.flatten(1).to(mu.dtype), t.reshape(b, n, -1).transpose(1, 2).to(mu.dtype)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save(self, path, **metadata) -> Path:
@@ -163,6 +170,27 @@ class ConvDecoder(ForwardModel):
         _load_state(model, state, str(weights_path), strict_buffers=False)
         model.metadata = {"source": "reference", "weights": str(weights_path)}
         return model.eval()
+
+
+def _subpixel_kernel(weight: torch.Tensor) -> torch.Tensor:
+    """A ConvTranspose2d(k=4, stride=2, padding=1) weight (C_in, C_out, 4, 4) -> the equivalent
+    convolution's (4 C_out, C_in, 3, 3): output pixel (2i + a, 2j + b) of channel o is channel
+    4 o + 2 a + b at (i, j), which sees input rows i - 1 .. i + 1 through taps 3 - 2u + a (u = 0, 1, 2)."""
+    c_in, c_out = weight.shape[:2]
+    kernel = weight.new_zeros(c_out, 2, 2, c_in, 3, 3)
+    for a in range(2):
+        for u in range(a, a + 2):
+            for b in range(2):
+                for v in range(b, b + 2):
+                    kernel[:, a, b, :, u, v] = weight[:, :, 3 - 2 * u + a, 3 - 2 * v + b].T
+    return kernel.reshape(4 * c_out, c_in, 3, 3)
+
+
+def _subpixel_transpose(x: torch.Tensor, kernel: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """ConvTranspose2d(k=4, stride=2, padding=1) of x (B, C_in, H, W) -> (B, C_out, 2H, 2W) as a 3x3
+    convolution to 4 C_out channels and a pixel shuffle."""
+    out = nn.functional.pixel_shuffle(nn.functional.conv2d(x, kernel, padding=1).contiguous(), 2)  # faster on NCHW
+    return out if bias is None else out + bias.view(1, -1, 1, 1)
 
 
 def _load_state(model: ConvDecoder, state: dict, where: str, *, strict_buffers: bool = True) -> None:
