@@ -73,7 +73,7 @@ class ConvDecoder(ForwardModel):
         ReLU and sigmoid by their derivative at h), about twice as fast as torch's forward AD on
         this network. The feature maps are channels-last and the one-channel output layer runs as
         its sub-pixel convolution (`_subpixel_transpose`), which CPU convolutions do faster here
-        (`benchmarks/engine_speed.py`); the values equal the module's up to float rounding.
+        (`benchmarks/jacobian_speed.py`); the values equal the module's up to float rounding.
         Eval mode only (dropout is the identity there).
         """
         if self.training:

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pixelai import ConvDecoder, IMAGE_SHAPE
-from pixelai.conv_decoder import SHIPPED_CHECKPOINT
+from pixelai.conv_decoder import SHIPPED_CHECKPOINT, _subpixel_kernel, _subpixel_transpose
 
 JMIN, JMAX = [-0.5, -0.3, -1.5, -1.5], [1.5, 1.0, 1.5, -0.05]
 
@@ -74,6 +74,19 @@ def test_jacobian_is_exact():
     assert torch.equal(jacobian_forward(m, mu)[1], jac)  # the engine asks the model for it
     with pytest.raises(ValueError, match="eval mode"):
         m.train().jacobian(mu)
+
+
+
+@pytest.mark.parametrize("c_out", [1, 3])
+def test_subpixel_convolution_equals_the_transposed_one(c_out):
+    """The 3x3 convolution + pixel shuffle that the Jacobian pass uses is ConvTranspose2d(4, 2, 1)."""
+    gen = torch.Generator().manual_seed(3)
+    layer = torch.nn.ConvTranspose2d(5, c_out, 4, stride=2, padding=1).double()
+    x = torch.randn(2, 5, 7, 10, generator=gen, dtype=torch.float64)
+    out = _subpixel_transpose(x, _subpixel_kernel(layer.weight), layer.bias)
+    assert out.shape == (2, c_out, 14, 20)
+    assert torch.allclose(out, layer(x), rtol=0, atol=1e-12)
+    assert not torch.allclose(out, layer(x.flip(-1)), atol=1e-3)  # the comparison can fail
 
 
 def test_checkpoint_round_trip(tmp_path):
