@@ -70,7 +70,7 @@ class ConvDecoder(ForwardModel):
 
         One pass that carries the n tangents d h / d mu_j beside the activations h through every
         layer (forward-mode differentiation written out: the linear layers without their bias,
-        ReLU and sigmoid by their derivative at h), about twice as fast as torch's forward AD on
+        ReLU and sigmoid by their derivative at h), 2.5-3.5x as fast as torch's forward AD on
         this network. The feature maps are channels-last and the one-channel output layer runs as
         its sub-pixel convolution (`_subpixel_transpose`), which CPU convolutions do faster here
         (`benchmarks/jacobian_speed.py`); the values equal the module's up to float rounding.
@@ -92,7 +92,8 @@ class ConvDecoder(ForwardModel):
                     h, t = (v.view(-1, 16, 7, 10).contiguous(memory_format=torch.channels_last) for v in (h, t))
                 elif isinstance(layer, nn.Linear):
                     h, t = layer(h), nn.functional.linear(t, layer.weight)
-                elif isinstance(layer, nn.ConvTranspose2d) and layer.out_channels == 1:
+                elif (isinstance(layer, nn.ConvTranspose2d) and layer.out_channels == 1
+                      and layer.kernel_size == (4, 4) and layer.stride == (2, 2) and layer.padding == (1, 1)):
                     kernel = _subpixel_kernel(layer.weight)
                     h = _subpixel_transpose(h, kernel, layer.bias)
                     t = _subpixel_transpose(t, kernel, None)
