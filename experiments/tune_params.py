@@ -51,6 +51,8 @@ def main(argv=None):
                     help="action, newton: Jacobian reuse tolerance (rad; see ActiveInferenceAgent; default: %(default)s)")
     ap.add_argument("--action-error", choices=("goal", "prediction"), default="goal",
                     help="action: what the action descends (see ActiveInferenceAgent; default: %(default)s)")
+    ap.add_argument("--action-ridge", nargs="+", type=float, default=[0.0],
+                    help="ridges on the action's Newton metric to try (fraction of its mean diagonal; newton only)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -70,8 +72,10 @@ def main(argv=None):
         from renderers.nao_world import NaoWorld
 
         world = NaoWorld(noise_std=ts.config.noise_std, seed=args.seed + 1)
-    grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k)
-    for method, sigma_v, beta, damping, k in grid:
+    grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k, args.action_ridge)
+    for method, sigma_v, beta, damping, k, ridge in grid:
+        if ridge and (method != "newton" or args.task != "action"):
+            continue
         change = {"sigma_v": sigma_v}
         if k is not None:
             change["k"] = k
@@ -88,12 +92,12 @@ def main(argv=None):
         else:
             r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method,
                            jacobian_tol=args.jacobian_tol if method == "newton" else 0.0,
-                           action_error=args.action_error)
+                           action_error=args.action_error, action_ridge=ridge)
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0
-        print(f"method={method} {change}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
-        rows.append({"method": method, "params": asdict(params), "summary": s, "seconds": seconds})
+        print(f"method={method} {change} action_ridge={ridge}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
+        rows.append({"method": method, "action_ridge": ridge, "params": asdict(params), "summary": s, "seconds": seconds})
     if world is not None:
         world.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)

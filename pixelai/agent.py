@@ -73,13 +73,19 @@ class ActiveInferenceAgent:
     Jacobian dg/dmu at the belief and the same clip, metric and gains: the model enters only
     through its Jacobian, and an arm whose view is the goal image is not moved. With a small
     K both settle where dg/dmu^T (x - rho) = 0. Without a goal image both are the paper's action.
+    action_ridge (newton only): the action's metric becomes J^T J + action_ridge * mean(diag J^T J) I
+    (Tikhonov), the belief's keeps its own. A direction the model sees with eigenvalue s^2 of J^T J
+    then moves by s^2 / (s^2 + ridge) of its Newton displacement: the strongly seen ones as before,
+    while an error along a barely seen one (pixel noise, or the model's error, which 1 / s amplifies)
+    no longer drives the arm along a direction whose motion the camera would hardly show (measured on
+    the benchmark's runaway trials, README). 0 (default): the plain Newton metric.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
 
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
-                 max_step: float = 0.05, action_error: str = "prediction"):
+                 max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -90,9 +96,14 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected jacobian_tol only with method='newton'; got method={method!r}")
         if not (math.isfinite(max_step) and max_step > 0):
             raise ValueError(f"Expected max_step > 0 (rad); got {max_step}")
+        if not (math.isfinite(action_ridge) and action_ridge >= 0):
+            raise ValueError(f"Expected action_ridge >= 0; got {action_ridge}")
+        if action_ridge > 0 and method != "newton":
+            raise ValueError(f"Expected action_ridge only with method='newton'; got method={method!r}")
         if action_error not in ACTION_ERRORS:
             raise ValueError(f"Expected action_error in {ACTION_ERRORS}; got {action_error!r}")
         self.action_error = action_error
+        self.action_ridge = action_ridge
         self.method = method
         self.jacobian_tol = jacobian_tol
         self.max_step = max_step
@@ -172,11 +183,12 @@ class ActiveInferenceAgent:
                                                                   retain_graph=with_attractor or more))
                         pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0, retain_graph=more)) \
                             if with_attractor else None
-                        drive = None if e_rho is None else solve_metric(jac, perception_term(g, leaf, e_rho, 1.0))
+                        drive = None if e_rho is None else solve_metric(jac, perception_term(g, leaf, e_rho, 1.0),
+                                                                                ridge=self.action_ridge)
                     else:
                         shift = metric_solve(jac, e_v)
                         pull = metric_solve(jac, goal - g) if with_attractor else None
-                        drive = None if e_rho is None else metric_solve(jac, e_rho)
+                        drive = None if e_rho is None else metric_solve(jac, e_rho, ridge=self.action_ridge)
                     term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
                     attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
                     act = term if drive is None else drive.clamp(-self.max_step, self.max_step) / sigma[:, None]

@@ -167,28 +167,33 @@ def jacobian_forward(model, mu: torch.Tensor, *, fd_step: float = 1e-3,
         return g, ((both[0] - both[1]) / (2 * fd_step)).transpose(1, 2)
 
 
-def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3) -> torch.Tensor:
+def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3, ridge: float = 0.0) -> torch.Tensor:
     """(J^T J + damping diag(J^T J) + eps)^-1 J^T r (B, n) rad, for J (B, P, n), r (B, ...) with P values.
 
-    damping: a float or a (B,) tensor (Levenberg-Marquardt).
+    damping: a float or a (B,) tensor (Levenberg-Marquardt); ridge: adds ridge * mean(diag J^T J) I
+    (Tikhonov, the same in every direction, so it also damps a weak combination of joints that the
+    per-joint damping leaves alone).
 
     Under the Laplace approximation J^T Sigma_v^-1 J is the precision of q(z); its inverse turns
     a gradient J^T r into a displacement in radians, the same in every direction.
     """
     grad = (jac.transpose(1, 2) @ residual.flatten(1).unsqueeze(2)).squeeze(2)
-    return solve_metric(jac, grad, damping=damping)
+    return solve_metric(jac, grad, damping=damping, ridge=ridge)
 
 
-def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3) -> torch.Tensor:
+def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3, ridge: float = 0.0) -> torch.Tensor:
     """(J^T J + damping diag(J^T J) + eps)^-1 grad (B, n), for J (B, P, n) and a gradient grad (B, n).
 
     `metric_solve` with the gradient given: e.g. an exact J^T r from a backward pass while the
-    metric comes from a Jacobian taken a little earlier (ActiveInferenceAgent's jacobian_tol).
+    metric comes from a Jacobian taken a little earlier (ActiveInferenceAgent's jacobian_tol);
+    damping and ridge as there.
     """
     h = jac.transpose(1, 2) @ jac
     diag = torch.diagonal(h, dim1=1, dim2=2)
     eps = 1e-9 * diag.amax(dim=1, keepdim=True).clamp_min(1e-12)
     lam = damping[:, None] if isinstance(damping, torch.Tensor) else damping
+    if ridge:
+        eps = eps + ridge * diag.mean(dim=1, keepdim=True)
     return torch.linalg.solve(h + torch.diag_embed(lam * diag + eps), grad)
 
 

@@ -75,6 +75,10 @@ def test_config_is_validated():
         BenchmarkConfig(levels=(4,))
     with pytest.raises(ValueError, match="only with method 'newton'"):
         BenchmarkConfig(method="gradient", jacobian_tol=0.01)
+    with pytest.raises(ValueError, match="action_ridge only with method 'newton'"):
+        BenchmarkConfig(method="gradient", action_ridge=0.01)
+    with pytest.raises(ValueError, match="action_ridge >= 0"):
+        BenchmarkConfig(action_ridge=-1.0)
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 

@@ -310,3 +310,45 @@ def test_goal_action_error_is_driven_by_the_goal_image_alone(method):
 def test_action_error_is_validated():
     with pytest.raises(ValueError, match="action_error"):
         ActiveInferenceAgent(LinearModel(), PARAMS, action_error="target")
+
+
+class WeakJointModel(LinearModel):
+    """LinearModel whose second joint the image barely shows (its column of A scaled by 1e-3)."""
+
+    def __init__(self):
+        super().__init__()
+        self.A[:, 1] *= 1e-3
+
+
+def test_action_ridge_damps_only_the_direction_the_model_barely_sees():
+    """action_ridge r: the action's Newton displacement is (J^T J + r mean(diag) I)^-1 J^T (x - rho):
+    the well seen joint moves as before, the barely seen one by s^2 / (s^2 + r mean(diag))."""
+    model = WeakJointModel()
+    params = InferenceParams(sigma_v=1.0, k=1.0, beta=0.0, dt=0.1, min_command=0.0)
+    q0 = torch.tensor([[0.0, 0.0]], dtype=torch.float64)
+    offset = torch.tensor([[0.01, 0.01]], dtype=torch.float64)  # inside the trust region
+
+    def first_action(ridge):
+        agent = ActiveInferenceAgent(model, params, method="newton", action_error="goal", action_ridge=ridge)
+        with torch.no_grad():
+            agent.reset(q0, goal=model(q0 - offset))
+            agent.step(model(q0))
+        return agent.a[0]
+
+    j = model.A
+    h = j.T @ j
+    ridge = 0.01
+    expected = -params.dt ** 2 / params.sigma_v * torch.linalg.solve(
+        h + torch.diag(1e-3 * torch.diagonal(h) + ridge * torch.diagonal(h).mean()), h @ offset[0])
+    torch.testing.assert_close(first_action(ridge), expected, rtol=1e-6, atol=1e-15)
+    plain = first_action(0.0)
+    ratio = first_action(ridge) / plain
+    assert 0.99 < float(ratio[0]) <= 1.0
+    assert float(ratio[1]) < 0.01
+
+
+@pytest.mark.parametrize("kw", [dict(action_ridge=-0.1, method="newton"), dict(action_ridge=float("nan"), method="newton"),
+                                dict(action_ridge=0.01, method="gradient")])
+def test_action_ridge_is_validated(kw):
+    with pytest.raises(ValueError, match="action_ridge"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **kw)

@@ -13,6 +13,7 @@ Rerunning with the same directory and configuration skips every finished chunk.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -44,6 +45,7 @@ class BenchmarkConfig:
     0 takes the Jacobian at every step.
     action_error: what the action descends (ActiveInferenceAgent): "goal" (the observation's
     error to the goal image, the project's default) or "prediction" (the paper's x - g(mu)).
+    action_ridge: the ridge on the action's Newton metric (method "newton", ActiveInferenceAgent).
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -60,6 +62,7 @@ class BenchmarkConfig:
     device: str = "cpu"
     jacobian_tol: float = 0.0
     action_error: str = "goal"
+    action_ridge: float = 0.0
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -77,6 +80,11 @@ class BenchmarkConfig:
                              f"Jacobian); got jacobian_tol={self.jacobian_tol} with method {self.method!r}")
         if self.action_error not in ("prediction", "goal"):
             raise ValueError(f"Expected action_error 'prediction' or 'goal'; got {self.action_error!r}")
+        if not (math.isfinite(self.action_ridge) and self.action_ridge >= 0):
+            raise ValueError(f"Expected action_ridge >= 0; got {self.action_ridge}")
+        if self.action_ridge > 0 and self.method != "newton":
+            raise ValueError(f"Expected action_ridge only with method 'newton' (it regularises the Newton metric); "
+                             f"got action_ridge={self.action_ridge} with method {self.method!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -141,7 +149,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
-                         action_error=cfg.action_error,
+                         action_error=cfg.action_error, action_ridge=cfg.action_ridge,
                          noise_seed=_noise_seed(cfg, level, chunk))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
