@@ -161,12 +161,22 @@ def test_workers_give_the_same_chunks(reduced_run, tmp_path):
         run_benchmark(tmp_path, sub, show_progress=False, workers=0)
 
 
+def test_workers_take_the_longest_chunks_first():
+    from pixelai.benchmark.run import _longest_first
+
+    jobs = [("m", "perception", 1, 0), ("m", "action", 1, 0), ("m", "action", 3, 0), ("m", "action", 3, 1),
+            ("m", "perception", 3, 0), ("m", "action", 2, 0)]
+    assert [job[1:] for job in _longest_first(jobs)] == [("action", 3, 0), ("action", 3, 1), ("action", 2, 0),
+                                                          ("action", 1, 0), ("perception", 3, 0), ("perception", 1, 0)]
+
+
 # Measured on this reduced run with the shipped decoder (stage 5, test MSE 0.000836), 2-core CPU,
 # one thread: decoder perception mean MAE 0.86 / 0.86 deg (L1 / L2), action success 6/6 and 5/6
 # (with the paper's action error x - g(mu): 6/6 and 2/6; 250 steps are short for level 2);
 # silhouette perception 0.83 / 0.83 deg, action success 6/6 and 4/6 (paper's: 6/6 and 2/6). The
 # full run (50 x 10 trials, README) measured mean MAE 1.30 / 1.59 (decoder) and 0.94 / 1.80
-# (silhouette), and 50 x 1 action trials 86 / 84 % (decoder) and 98 / 94 % (silhouette): the
+# (silhouette), action success 90.2 / 84.8 % (decoder; 50 x 1 trials: 86 / 84 %) and, on 50 x 1
+# trials, 98 / 94 % (silhouette): the
 # thresholds add a margin (one trial for the action) to the reduced run's values and stay below
 # the full run's means.
 PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.1, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}

@@ -233,13 +233,20 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
             finally:
                 runner.close()
         else:
-            _run_in_workers(out, cfg, jobs, bars, workers)
+            _run_in_workers(out, cfg, _longest_first(jobs), bars, workers)
     finally:
         for bar in bars.values():
             bar.close()
     from .report import write_report
 
     return write_report(out, cfg, trials)
+
+
+def _longest_first(jobs: list) -> list:
+    """Jobs in the order of their expected cost (action before perception, level 3 first; a stable
+    sort keeps the chunks' order), so that the workers do not end on one long chunk while the
+    others idle: in the full action run one level-3 chunk ran alone for its last 5 minutes."""
+    return sorted(jobs, key=lambda job: (job[1] == "action", job[2]), reverse=True)
 
 
 def _run_in_workers(out: Path, cfg: BenchmarkConfig, jobs: list, bars: dict, workers: int) -> None:
