@@ -31,7 +31,7 @@ def _train(args) -> int:
     cfg = TrainConfig(lr=args.lr, lr_decay=args.lr_decay, lr_decay_every=args.lr_decay_every,
                       batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
-                      dropout=args.dropout)
+                      dropout=args.dropout, width=args.width)
     dataset = args.dataset[0] if len(args.dataset) == 1 else args.dataset
     summary = train(dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
                     max_seconds=args.max_seconds, init=args.init)
@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--dropout", type=float, default=0.15,
                    help="dropout before the last layer while training; 0 lets a fine-tuning stage fit the "
                         "network as it is evaluated (default: %(default)s, the paper's)")
+    t.add_argument("--width", type=int, default=1,
+                   help="hidden layers' size factor of the ConvDecoder (1: the released network; with --init, "
+                        "the checkpoint's; default: %(default)s)")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     t.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")

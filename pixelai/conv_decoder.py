@@ -24,13 +24,16 @@ _REFERENCE_KEYS = ("ff_layers.0", "ff_layers.2", "conv_layers.0", "conv_layers.2
 class ConvDecoder(ForwardModel):
     """Linear 4->512, Linear 512->1120 -> 16x7x10 -> UpConv/Conv x2 -> Dropout -> UpConv -> sigmoid.
 
+    width: every hidden layer's size times this (1: the released network; 2: 1024 units and
+    32 / 128 / 128 / 32 / 32 channels, about 4x the convolutions' cost, for a decoder whose fit
+    the released size limits).
     joint_min, joint_max: per-joint range (rad), shape (n,); the input is min-max normalised to
     [-1, 1] inside the module, so gradients are with respect to radians.
     `input_scale` (n,) = 2 / (max - min) is d(normalised input)/d(radians).
     forward(mu): (B, n) rad -> (B, 1, 56, 80) in [0, 1].
     """
 
-    def __init__(self, joint_min, joint_max, *, joint_names=JOINT_NAMES, dropout: float = 0.15):
+    def __init__(self, joint_min, joint_max, *, joint_names=JOINT_NAMES, dropout: float = 0.15, width: int = 1):
         super().__init__()
         jmin = torch.as_tensor(np.asarray(joint_min, dtype=np.float64), dtype=torch.float32)
         jmax = torch.as_tensor(np.asarray(joint_max, dtype=np.float64), dtype=torch.float32)
@@ -41,18 +44,23 @@ class ConvDecoder(ForwardModel):
             raise ValueError(f"Expected finite joint ranges with max > min; got min {jmin.tolist()}, max {jmax.tolist()}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"Expected dropout in [0, 1); got {dropout}")
+        if isinstance(width, bool) or not isinstance(width, int) or width < 1:
+            raise ValueError(f"Expected width an int >= 1; got {width!r}")
+        self.width = width
+        self.grid = (16 * width, 7, 10)  # the feature map the linear layers reshape to
+        c, wide = 16 * width, 64 * width
         self.joint_names = tuple(joint_names)
         self.register_buffer("joint_min", jmin)
         self.register_buffer("joint_max", jmax)
         self.register_buffer("input_scale", 2.0 / (jmax - jmin))
-        self.ff_layers = nn.Sequential(nn.Linear(n, 512), nn.ReLU(), nn.Linear(512, 1120), nn.ReLU())
+        self.ff_layers = nn.Sequential(nn.Linear(n, 512 * width), nn.ReLU(), nn.Linear(512 * width, c * 70), nn.ReLU())
         self.conv_layers = nn.Sequential(
-            nn.ConvTranspose2d(16, 64, 4, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1, padding=1), nn.ReLU(),
-            nn.ConvTranspose2d(64, 16, 4, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(16, 16, 3, stride=1, padding=1), nn.ReLU(),
+            nn.ConvTranspose2d(c, wide, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(wide, wide, 3, stride=1, padding=1), nn.ReLU(),
+            nn.ConvTranspose2d(wide, c, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(c, c, 3, stride=1, padding=1), nn.ReLU(),
             nn.Dropout(dropout),
-            nn.ConvTranspose2d(16, 1, 4, stride=2, padding=1), nn.Sigmoid(),
+            nn.ConvTranspose2d(c, 1, 4, stride=2, padding=1), nn.Sigmoid(),
         )
         self.metadata: dict = {}
 
@@ -62,7 +70,7 @@ class ConvDecoder(ForwardModel):
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
         x = self.normalize(mu).to(self.joint_min.dtype)
-        h = self.ff_layers(x).view(-1, 16, 7, 10)
+        h = self.ff_layers(x).view(-1, *self.grid)
         return self.conv_layers(h).to(mu.dtype)
 
     def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -89,7 +97,7 @@ class ConvDecoder(ForwardModel):
 
             for layer in (*self.ff_layers, None, *self.conv_layers):
                 if layer is None:
-                    h, t = (v.view(-1, 16, 7, 10).contiguous(memory_format=torch.channels_last) for v in (h, t))
+                    h, t = (v.view(-1, *self.grid).contiguous(memory_format=torch.channels_last) for v in (h, t))
                 elif isinstance(layer, nn.Linear):
                     h, t = layer(h), nn.functional.linear(t, layer.weight)
                 elif (isinstance(layer, nn.ConvTranspose2d) and layer.out_channels == 1
@@ -121,7 +129,7 @@ class ConvDecoder(ForwardModel):
         meta = {**self.metadata, **metadata}
         meta.update(architecture=ARCHITECTURE, version=ARCHITECTURE_VERSION, joint_names=list(self.joint_names),
                     joint_min=self.joint_min.tolist(), joint_max=self.joint_max.tolist(),
-                    image_shape=list(IMAGE_SHAPE), dropout=float(self.conv_layers[8].p))
+                    image_shape=list(IMAGE_SHAPE), dropout=float(self.conv_layers[8].p), width=self.width)
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
         atomic_torch_save({"metadata": meta, "state_dict": state}, path)
         return path
@@ -144,7 +152,7 @@ class ConvDecoder(ForwardModel):
         if tuple(meta.get("image_shape", ())) != IMAGE_SHAPE:
             raise ValueError(f"Expected image shape {IMAGE_SHAPE} in {path}; got {meta.get('image_shape')}")
         model = cls(meta["joint_min"], meta["joint_max"], joint_names=tuple(meta["joint_names"]),
-                    dropout=meta.get("dropout", 0.15))
+                    dropout=meta.get("dropout", 0.15), width=int(meta.get("width", 1)))
         _load_state(model, blob["state_dict"], str(path))
         model.metadata = dict(meta)
         return model.eval()

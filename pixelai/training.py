@@ -36,6 +36,7 @@ class TrainConfig:
     seed: int = 0
     threads: int | None = None
     dropout: float = 0.15
+    width: int = 1
 
     def __post_init__(self):
         if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
@@ -46,13 +47,15 @@ class TrainConfig:
             raise ValueError(f"Expected positive max_steps, eval_every and patience; got {self}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"Expected dropout in [0, 1); got {self.dropout}")
+        if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 1:
+            raise ValueError(f"Expected width an int >= 1 (ConvDecoder); got {self.width!r}")
 
 
 RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on other threads
 
 
 def _run_identity(config: dict) -> dict:
-    config = {"dropout": 0.15, **config}  # states written before dropout was a setting trained with 0.15
+    config = {"dropout": 0.15, "width": 1, **config}  # states written before these were settings
     return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
 
 
@@ -120,9 +123,12 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     torch.manual_seed(cfg.seed)
     if init is None:
         jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
-        model = ConvDecoder(jmin.numpy(), jmax.numpy(), dropout=cfg.dropout).to(device)
+        model = ConvDecoder(jmin.numpy(), jmax.numpy(), dropout=cfg.dropout, width=cfg.width).to(device)
     else:
         model = ConvDecoder.from_checkpoint(init).to(device)
+        if model.width != cfg.width:
+            raise ValueError(f"Expected the width of the init checkpoint {init} ({model.width}) as the config's; "
+                             f"got width {cfg.width} (pass --width {model.width})")
         model.conv_layers[8].p = cfg.dropout
     init = None if init is None else str(init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

@@ -174,17 +174,23 @@ class NaoWorld:
                 lightDirection=LIGHT_DIRECTION, lightAmbientCoeff=0.6, lightDiffuseCoeff=0.5,
                 lightSpecularCoeff=0.05, flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
                 physicsClientId=self._client)
-            rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
             seg = np.asarray(seg).reshape(h, w)
-            obj = seg & ((1 << 24) - 1)
-            link = (seg >> 24) - 1
-            arm = (seg >= 0) & (obj == self._robot) & np.isin(link, self._arm_ids)
-            rgb[seg < 0] = BACKGROUND_GREY
-            if self.noise_std > 0:
-                noisy = rgb / 255.0 + self._rng.normal(0.0, self.noise_std, size=(h, w, 1))
-                rgb = np.round(np.clip(noisy, 0.0, 1.0) * 255.0).astype(np.uint8)
-            self._frame = (rgb, arm)
+            rgb = np.where((seg < 0)[:, :, None], np.uint8(BACKGROUND_GREY),
+                           np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3])
+            if self.noise_std > 0:  # in place, the same operations as rgb / 255 + noise, clip, x 255, round
+                noisy = rgb.astype(np.float64)
+                noisy /= 255.0
+                noisy += self._rng.normal(0.0, self.noise_std, size=(h, w, 1))
+                np.clip(noisy, 0.0, 1.0, out=noisy)
+                noisy *= 255.0
+                rgb = np.round(noisy, out=noisy).astype(np.uint8)
+            self._frame = (rgb, seg)
         return self._frame
+
+    def _arm_mask(self) -> np.ndarray:
+        """Pixels of the current frame that show the arm, from the frame's segmentation (H, W) bool."""
+        seg = self._render()[1]
+        return (seg >= 0) & ((seg & ((1 << 24) - 1)) == self._robot) & np.isin((seg >> 24) - 1, self._arm_ids)
 
     def camera_image(self) -> np.ndarray:
         """The current raw frame, uint8 RGB (H, W, 3) at the world's resolution."""
@@ -192,7 +198,7 @@ class NaoWorld:
 
     def segmentation(self) -> np.ndarray:
         """Pixels of the current frame that show the arm, bool (H, W)."""
-        return self._render()[1].copy()
+        return self._arm_mask()
 
     def observation(self) -> np.ndarray:
         """The preprocessed current frame, float32 (1, 56, 80) in [0, 1]."""
@@ -200,7 +206,7 @@ class NaoWorld:
 
     def arm_coverage(self) -> float:
         """Fraction of the frame covered by the arm."""
-        return float(self._render()[1].mean())
+        return float(self._arm_mask().mean())
 
     # -- lifetime ------------------------------------------------------------------------------
     def close(self) -> None:

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pixelai import ConvDecoder, IMAGE_SHAPE
-from pixelai.conv_decoder import SHIPPED_CHECKPOINT, _subpixel_kernel, _subpixel_transpose
+from pixelai.conv_decoder import SHIPPED_CHECKPOINT, _load_state, _subpixel_kernel, _subpixel_transpose
 
 JMIN, JMAX = [-0.5, -0.3, -1.5, -1.5], [1.5, 1.0, 1.5, -0.05]
 
@@ -99,6 +99,28 @@ def test_checkpoint_round_trip(tmp_path):
     assert back.metadata["test_mse"] == 0.001 and back.metadata["data_seed"] == 7
     assert back.metadata["joint_names"] == list(m.joint_names)
     assert not back.training
+
+
+def test_wider_decoder(tmp_path):
+    """width 2: twice the units and channels, the same image, an exact Jacobian, kept by checkpoints."""
+    import torch.autograd.forward_ad as fwAD
+
+    torch.manual_seed(3)
+    m = ConvDecoder(JMIN, JMAX, width=2).double().eval()
+    assert [layer.out_channels for layer in m.conv_layers if hasattr(layer, "out_channels")] == [128, 128, 32, 32, 1]
+    mu = torch.tensor([[0.54, 0.0, 0.13, -0.70], [0.3, 0.2, -0.2, -0.9]], dtype=torch.float64)
+    g, jac = m.jacobian(mu)
+    assert torch.allclose(g, m(mu).flatten(1), rtol=0, atol=1e-14)
+    with fwAD.dual_level():
+        _, tangent = fwAD.unpack_dual(m(fwAD.make_dual(mu, torch.tensor([[0.0, 0, 1, 0]] * 2, dtype=mu.dtype))))
+    assert torch.allclose(jac[..., 2], tangent.flatten(1), rtol=1e-10, atol=1e-12)
+    back = ConvDecoder.from_checkpoint(m.float().save(tmp_path / "wide.pt"))
+    assert back.width == 2 and torch.equal(back(mu.float()), m(mu.float()))
+    with pytest.raises(ValueError, match="another architecture"):
+        _load_state(ConvDecoder(JMIN, JMAX), m.state_dict(), "a width-2 state")
+    for width in (0, 1.5, True):
+        with pytest.raises(ValueError, match="width"):
+            ConvDecoder(JMIN, JMAX, width=width)
 
 
 def test_bad_checkpoints(tmp_path):

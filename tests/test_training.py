@@ -97,6 +97,17 @@ def test_dropout_setting(dataset, tmp_path):
     train(dataset, tmp_path, TrainConfig(**{**CFG, "max_steps": 20, "eval_every": 10}), show_progress=False)
 
 
+def test_width_setting(dataset, tmp_path):
+    with pytest.raises(ValueError, match="width"):
+        TrainConfig(width=0)
+    wide = tmp_path / "wide"
+    train(dataset, wide, TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10, "width": 2}), show_progress=False)
+    assert ConvDecoder.from_checkpoint(wide / "best.pt").width == 2
+    with pytest.raises(ValueError, match="--width 2"):  # fine-tuning keeps the checkpoint's width
+        train(dataset, tmp_path / "tune", TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10}),
+              show_progress=False, init=wide / "best.pt")
+
+
 def _resaved(dataset, path, **config):
     """The toy dataset saved again with other provenance settings."""
     from pixelai.data import load_dataset

@@ -66,6 +66,19 @@ def test_same_seed_same_noisy_images(in_view_poses):
         assert np.array_equal(a.reset(in_view_poses[1]), c.reset(in_view_poses[1]))
 
 
+def test_noise_is_the_seeded_gaussian_on_the_clean_frame(in_view_poses):
+    """The noise model, pinned to its formula: round(clip(clean / 255 + N(0, std), 0, 1) * 255),
+    one draw per pixel shared by the channels, from numpy's default_rng(seed)."""
+    with NaoWorld(noise_std=0.007) as noisy, NaoWorld() as clean:
+        noisy.reset(in_view_poses[0], seed=11)
+        clean.reset(in_view_poses[0])
+        w, h = STANDARD_RESOLUTION
+        noise = np.random.default_rng(11).normal(0.0, 0.007, size=(h, w, 1))
+        expected = np.round(np.clip(clean.camera_image() / 255.0 + noise, 0.0, 1.0) * 255.0).astype(np.uint8)
+        assert np.array_equal(noisy.camera_image(), expected)
+        assert np.array_equal(noisy.segmentation(), clean.segmentation())
+
+
 def test_bad_inputs(world):
     with pytest.raises(ValueError, match="Expected q of shape"):
         world.reset([0.0, 0.0])
