@@ -83,6 +83,18 @@ def test_config_is_validated():
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
 
+def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
+    from pixelai.benchmark.run import _check_config
+
+    cfg = BenchmarkConfig()
+    old = cfg.to_json()
+    del old["action_ridge"]
+    (tmp_path / "config.json").write_text(json.dumps({"config": old}))
+    _check_config(tmp_path, cfg)  # the run had the setting's original value
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig(action_ridge=0.01))
+
+
 def test_model_options_from_the_command_line():
     import argparse
 

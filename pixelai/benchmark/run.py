@@ -112,10 +112,14 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
+ADDED_SETTINGS = {"action_ridge": 0.0}
+"""BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
+
+
 def _check_config(out: Path, cfg: BenchmarkConfig, workers: int = 1) -> None:
     path = out / "config.json"
     if path.is_file():
-        old = json.loads(path.read_text())["config"]
+        old = {**ADDED_SETTINGS, **json.loads(path.read_text())["config"]}
         if old != cfg.to_json():
             raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got {old} there "
                              f"and {cfg.to_json()} now. Use another --out.")
