@@ -75,10 +75,11 @@ class ActiveInferenceAgent:
     K both settle where dg/dmu^T (x - rho) = 0. Without a goal image both are the paper's action.
     action_ridge (newton only): the action's metric becomes J^T J + action_ridge * mean(diag J^T J) I
     (Tikhonov), the belief's keeps its own. A direction the model sees with eigenvalue s^2 of J^T J
-    then moves by s^2 / (s^2 + ridge) of its Newton displacement: the strongly seen ones as before,
-    while an error along a barely seen one (pixel noise, or the model's error, which 1 / s amplifies)
-    no longer drives the arm along a direction whose motion the camera would hardly show (measured on
-    the benchmark's runaway trials, README). 0 (default): the plain Newton metric.
+    then moves by s^2 / (s^2 + action_ridge * mean diag) of its Newton displacement: the strongly
+    seen ones nearly as before, while an error along a barely seen one (pixel noise, or the model's
+    error, which 1 / s amplifies) no longer drives the arm along a direction whose motion the camera
+    would hardly show. On the decoder's runaway trials it stops them, but short of the goal, and it
+    slows the others (README); 0 (default): the plain Newton metric.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
