@@ -6,7 +6,8 @@
         --sigma-v 40 80 160 --beta 2e-4 5e-4 --damping 1 3
 
 The trial set uses --seed 1 by default, not the benchmark's seed 0, so the benchmark is never
-tuned on its own trials. Prints one line per setting (mean MAE or goal error in degrees,
+tuned on its own trials. For action, every setting starts the camera noise from seed + 1, so all
+settings see the same noise. Prints one line per setting (mean MAE or goal error in degrees,
 success rate, median steps) and writes the table as JSON to --out. The chosen values go into
 pixelai/benchmark/params.py with the command that found them.
 """
@@ -53,6 +54,8 @@ def main(argv=None):
                     help="action: what the action descends (see ActiveInferenceAgent; default: %(default)s)")
     ap.add_argument("--action-ridge", nargs="+", type=float, default=[0.0],
                     help="ridges on the action's Newton metric to try (fraction of its mean diagonal; newton only)")
+    ap.add_argument("--action-trust-window", nargs="+", type=int, default=[0],
+                    help="action ridge adaptation windows to try (steps; newton with --action-error goal; 0: off)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -72,9 +75,12 @@ def main(argv=None):
         from renderers.nao_world import NaoWorld
 
         world = NaoWorld(noise_std=ts.config.noise_std, seed=args.seed + 1)
-    grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k, args.action_ridge)
-    for method, sigma_v, beta, damping, k, ridge in grid:
-        if ridge and (method != "newton" or args.task != "action"):
+    grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k, args.action_ridge,
+                             args.action_trust_window)
+    for method, sigma_v, beta, damping, k, ridge, window in grid:
+        if (ridge or window) and (method != "newton" or args.task != "action"):
+            continue
+        if window and args.action_error != "goal":
             continue
         change = {"sigma_v": sigma_v}
         if k is not None:
@@ -92,12 +98,13 @@ def main(argv=None):
         else:
             r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method,
                            jacobian_tol=args.jacobian_tol if method == "newton" else 0.0,
-                           action_error=args.action_error, action_ridge=ridge)
+                           action_error=args.action_error, action_ridge=ridge, action_trust_window=window,
+                           noise_seed=args.seed + 1)
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0
-        print(f"method={method} {change} action_ridge={ridge}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
-        rows.append({"method": method, "action_ridge": ridge, "params": asdict(params), "summary": s, "seconds": seconds})
+        print(f"method={method} {change} action_ridge={ridge} action_trust_window={window}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
+        rows.append({"method": method, "action_ridge": ridge, "action_trust_window": window, "params": asdict(params), "summary": s, "seconds": seconds})
     if world is not None:
         world.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .free_energy import (action_derivative, adapt_sigma_v, attractor_term, belief_derivative, clip_action,
-                          euler_step, error_to_goal, gate_command, jacobian_forward, mean_squared, metric_solve,
-                          perception_term, predict_with_graph, prediction_error, solve_metric, to_normalized)
+from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, attractor_term, belief_derivative,
+                          clip_action, euler_step, error_to_goal, gate_command, jacobian_forward, mean_squared,
+                          metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
+                          prediction_error, solve_metric, to_normalized)
 from .inference_params import InferenceParams
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
                          eval_mode, gradient_scale, joint_bounds)
@@ -45,6 +46,7 @@ class AgentStep:
 
 
 ACTION_ERRORS = ("prediction", "goal")
+TRUST_RIDGE_START, TRUST_RIDGE_MAX = 0.01, 1.0  # the action_trust_window ridge's first and largest value
 
 
 class ActiveInferenceAgent:
@@ -80,13 +82,27 @@ class ActiveInferenceAgent:
     error, which 1 / s amplifies) no longer drives the arm along a direction whose motion the camera
     would hardly show. On the decoder's runaway trials it stops them, but short of the goal, and it
     slows the others (README); 0 (default): the plain Newton metric.
+    action_trust_window (newton with action_error "goal"; steps, 0: off): the action ridge adapts
+    per trial, as Levenberg-Marquardt's damping does, to how well the world answers the model.
+    Every step the model predicts how much the command it sends will lower the observed error to
+    the goal, mean((x - rho)^2) (`free_energy.predicted_error_reduction`, from J at the belief);
+    every action_trust_window steps the fall actually observed over the window (two frames'
+    noise, whatever the window's length) is compared with the sum of those predictions: a
+    gain ratio under 1/4 raises the trial's ridge (x4, from TRUST_RIDGE_START to TRUST_RIDGE_MAX),
+    one over 3/4 lowers it (/4, back to action_ridge), and a window whose predicted fall is below
+    action_trust_floor (mean squared units; the default is a few times the frame-to-frame noise
+    of that error on the benchmark's camera) is not judged (`free_energy.adapt_action_ridge`).
+    A trial whose arm moves as the model expects keeps the plain Newton action; one whose
+    commands the image does not answer (a direction the model sees wrongly, a joint at its limit)
+    has them damped.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
 
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
-                 max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0):
+                 max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
+                 action_trust_window: int = 0, action_trust_floor: float = 2e-5):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -103,6 +119,15 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected action_ridge only with method='newton'; got method={method!r}")
         if action_error not in ACTION_ERRORS:
             raise ValueError(f"Expected action_error in {ACTION_ERRORS}; got {action_error!r}")
+        if isinstance(action_trust_window, bool) or not isinstance(action_trust_window, int) or action_trust_window < 0:
+            raise ValueError(f"Expected action_trust_window an int >= 0 (steps); got {action_trust_window!r}")
+        if action_trust_window and (method != "newton" or action_error != "goal"):
+            raise ValueError("Expected action_trust_window only with method='newton' and action_error='goal'; got "
+                             f"method={method!r}, action_error={action_error!r}")
+        if not (math.isfinite(action_trust_floor) and action_trust_floor > 0):
+            raise ValueError(f"Expected action_trust_floor > 0; got {action_trust_floor}")
+        self.action_trust_window = action_trust_window
+        self.action_trust_floor = action_trust_floor
         self.action_error = action_error
         self.action_ridge = action_ridge
         self.method = method
@@ -142,8 +167,16 @@ class ActiveInferenceAgent:
         self.adapted = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
         self.failed = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
         self._jac, self._jac_at = None, None
+        self._ridge = torch.full((batch,), self.action_ridge, dtype=mu0.dtype, device=mu0.device)
+        self._window_error = torch.full((batch,), math.nan, dtype=mu0.dtype, device=mu0.device)
+        self._window_fall = torch.zeros(batch, dtype=mu0.dtype, device=mu0.device)
         self.messages = []
         self.steps = 0
+
+    @property
+    def action_ridges(self) -> torch.Tensor:
+        """(B,) each trial's current action ridge (action_ridge, or as action_trust_window adapted it)."""
+        return self._ridge.clone()
 
     def step(self, observation) -> AgentStep:
         """One iteration of Algorithm 1 on observation (B, 1, H, W) in [0, 1] (tensor or array)."""
@@ -178,6 +211,8 @@ class ActiveInferenceAgent:
                 with_attractor = goal is not None and p.beta > 0
                 e_rho = error_to_goal(x, goal) if goal is not None and self.action_error == "goal" else None
                 more = e_rho is not None  # a third product on the same graph follows
+                trust = bool(self.action_trust_window) and e_rho is not None
+                ridge = self._trust_ridge(rows, mean_squared(e_rho)) if trust else self.action_ridge
                 if self.method == "newton":
                     if reuse:
                         shift = solve_metric(jac, perception_term(g, leaf, e_v, 1.0,
@@ -185,11 +220,11 @@ class ActiveInferenceAgent:
                         pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0, retain_graph=more)) \
                             if with_attractor else None
                         drive = None if e_rho is None else solve_metric(jac, perception_term(g, leaf, e_rho, 1.0),
-                                                                                ridge=self.action_ridge)
+                                                                                ridge=ridge)
                     else:
                         shift = metric_solve(jac, e_v)
                         pull = metric_solve(jac, goal - g) if with_attractor else None
-                        drive = None if e_rho is None else metric_solve(jac, e_rho, ridge=self.action_ridge)
+                        drive = None if e_rho is None else metric_solve(jac, e_rho, ridge=ridge)
                     term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
                     attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
                     act = term if drive is None else drive.clamp(-self.max_step, self.max_step) / sigma[:, None]
@@ -217,6 +252,9 @@ class ActiveInferenceAgent:
                 new_mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
                 new_a = torch.where(bad[:, None], torch.zeros_like(new_a), new_a)
             self._store(rows, new_mu, new_a, sigma, adapted, bad)
+            if trust:
+                sent = gate_command(new_a, p.dt, p.min_command) * p.dt
+                self._put(self._window_fall, rows, live(self._window_fall) + predicted_error_reduction(jac, e_rho, sent))
             self._put(visual_error, rows, err)
             if goal_error is not None:
                 self._put(goal_error, rows, mean_squared(goal - g.detach()))
@@ -224,6 +262,22 @@ class ActiveInferenceAgent:
         action = gate_command(self.a, p.dt, p.min_command)
         return AgentStep(mu=self.mu.clone(), action=action, visual_error=visual_error, goal_error=goal_error,
                          failed=self.failed.clone())
+
+    def _trust_ridge(self, rows, err: torch.Tensor) -> torch.Tensor:
+        """The live trials' action ridge for this step, judging the window that ends here (see
+        action_trust_window); err (b,) is this frame's mean squared error to the goal."""
+        def live(v):
+            return v if rows is None else v[rows]
+
+        if self.steps % self.action_trust_window == 0:
+            if self.steps > 0:
+                self._put(self._ridge, rows, adapt_action_ridge(
+                    live(self._ridge), live(self._window_error) - err, live(self._window_fall),
+                    floor=self.action_trust_floor, base=self.action_ridge, start=TRUST_RIDGE_START,
+                    largest=TRUST_RIDGE_MAX))
+            self._put(self._window_error, rows, err)
+            self._put(self._window_fall, rows, torch.zeros_like(err))
+        return live(self._ridge)
 
     def _metric_jacobian(self, mu: torch.Tensor, rows) -> torch.Tensor:
         """The metric's J (b, P, n) for the live rows, taken afresh where stale (see jacobian_tol)."""
@@ -247,7 +301,8 @@ class ActiveInferenceAgent:
         if self.mu is None:
             raise RuntimeError("Expected reset(mu0) before keep(); got keep() on an agent that was never reset")
         rows = torch.as_tensor(rows, dtype=torch.long, device=self.mu.device)
-        for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed", "_jac", "_jac_at"):
+        for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed", "_jac", "_jac_at", "_ridge", "_window_error",
+                     "_window_fall"):
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, value[rows])

@@ -167,11 +167,11 @@ def jacobian_forward(model, mu: torch.Tensor, *, fd_step: float = 1e-3,
         return g, ((both[0] - both[1]) / (2 * fd_step)).transpose(1, 2)
 
 
-def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3, ridge: float = 0.0) -> torch.Tensor:
+def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3, ridge=0.0) -> torch.Tensor:
     """(J^T J + damping diag(J^T J) + eps)^-1 J^T r (B, n) rad, for J (B, P, n), r (B, ...) with P values.
 
-    damping: a float or a (B,) tensor (Levenberg-Marquardt); ridge: adds ridge * mean(diag J^T J) I
-    (Tikhonov, the same in every direction, so it also damps a weak combination of joints that the
+    damping: a float or a (B,) tensor (Levenberg-Marquardt); ridge (a float or (B,)): adds
+    ridge * mean(diag J^T J) I (Tikhonov, the same in every direction, so it also damps a weak combination of joints that the
     per-joint damping leaves alone).
 
     Under the Laplace approximation J^T Sigma_v^-1 J is the precision of q(z); its inverse turns
@@ -181,7 +181,7 @@ def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3, rid
     return solve_metric(jac, grad, damping=damping, ridge=ridge)
 
 
-def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3, ridge: float = 0.0) -> torch.Tensor:
+def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3, ridge=0.0) -> torch.Tensor:
     """(J^T J + damping diag(J^T J) + eps)^-1 grad (B, n), for J (B, P, n) and a gradient grad (B, n).
 
     `metric_solve` with the gradient given: e.g. an exact J^T r from a backward pass while the
@@ -192,9 +192,39 @@ def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3, ridge: 
     diag = torch.diagonal(h, dim1=1, dim2=2)
     eps = 1e-9 * diag.amax(dim=1, keepdim=True).clamp_min(1e-12)
     lam = damping[:, None] if isinstance(damping, torch.Tensor) else damping
-    if ridge:
-        eps = eps + ridge * diag.mean(dim=1, keepdim=True)
+    if isinstance(ridge, torch.Tensor) or ridge:
+        eps = eps + _per_row(ridge, diag) * diag.mean(dim=1, keepdim=True)
     return torch.linalg.solve(h + torch.diag_embed(lam * diag + eps), grad)
+
+
+def predicted_error_reduction(jac: torch.Tensor, e: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
+    """mean(e^2) - mean((e + J dq)^2) (B,): how much moving the arm by dq (B, n) rad lowers the
+    mean squared error e = x - rho (B, ...) with P values, if the image changes as the model's
+    J (B, P, n) says (its first-order prediction of x)."""
+    moved = e.flatten(1) + (jac @ dq.unsqueeze(2)).squeeze(2)
+    return mean_squared(e) - mean_squared(moved)
+
+
+RIDGE_UP, RIDGE_DOWN = 0.25, 0.75  # gain ratios below / above which the ridge grows / shrinks
+
+
+def adapt_action_ridge(ridge: torch.Tensor, actual: torch.Tensor, predicted: torch.Tensor, *, floor: float,
+                       base: float, start: float, largest: float, factor: float = 4.0) -> torch.Tensor:
+    """The trust-region rule of Levenberg-Marquardt on the closed loop's gain ratio (an extension).
+
+    ridge (B,): each trial's current action ridge; actual (B,): how much the observed error to the
+    goal fell over a window of steps; predicted (B,): the sum of the model's predictions of it
+    (`predicted_error_reduction`) for the commands sent. Where predicted > floor, a gain ratio
+    actual / predicted below RIDGE_UP (the world did not answer as the model said) multiplies
+    the ridge by `factor` (at least `start`, at most `largest`), one above RIDGE_DOWN divides it
+    by `factor` (back to `base` once below `start`); elsewhere the ridge stays.
+    """
+    judged = predicted > floor
+    ratio = actual / torch.where(judged, predicted, torch.ones_like(predicted))
+    up = (ridge * factor).clamp(min=max(start, base), max=max(largest, base))
+    down = ridge / factor
+    down = torch.where(down < start, torch.full_like(down, base), down).clamp(min=base)
+    return torch.where(judged & (ratio < RIDGE_UP), up, torch.where(judged & (ratio > RIDGE_DOWN), down, ridge))
 
 
 def laplace_newton_step(jac: torch.Tensor, e_v: torch.Tensor, *, damping=1e-3,

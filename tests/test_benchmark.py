@@ -79,6 +79,10 @@ def test_config_is_validated():
         BenchmarkConfig(method="gradient", action_ridge=0.01)
     with pytest.raises(ValueError, match="action_ridge >= 0"):
         BenchmarkConfig(action_ridge=-1.0)
+    with pytest.raises(ValueError, match="action_trust_window only with method 'newton' and action_error 'goal'"):
+        BenchmarkConfig(action_error="prediction", action_trust_window=10)
+    with pytest.raises(ValueError, match="action_trust_window an int"):
+        BenchmarkConfig(action_trust_window=-5)
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
@@ -88,11 +92,13 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
 
     cfg = BenchmarkConfig()
     old = cfg.to_json()
-    del old["action_ridge"]
+    del old["action_ridge"], old["action_trust_window"]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
-    _check_config(tmp_path, cfg)  # the run had the setting's original value
+    _check_config(tmp_path, cfg)  # the run had the settings' original values
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(action_ridge=0.01))
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=10))
 
 
 def test_model_options_from_the_command_line():

@@ -352,3 +352,81 @@ def test_action_ridge_damps_only_the_direction_the_model_barely_sees():
 def test_action_ridge_is_validated(kw):
     with pytest.raises(ValueError, match="action_ridge"):
         ActiveInferenceAgent(LinearModel(), PARAMS, **kw)
+
+
+def test_predicted_error_reduction_is_exact_for_a_linear_world():
+    from pixelai.free_energy import jacobian_forward, mean_squared, predicted_error_reduction
+
+    model = LinearModel()
+    q, dq = torch.tensor([[0.1, -0.2], [0.0, 0.3]], dtype=torch.float64), torch.tensor([[0.02, 0.01], [-0.03, 0.0]],
+                                                                                         dtype=torch.float64)
+    rho = model(torch.tensor([[0.3, 0.0]], dtype=torch.float64))
+    with torch.no_grad():
+        e = model(q) - rho
+        jac = jacobian_forward(model, q)[1]
+        torch.testing.assert_close(predicted_error_reduction(jac, e, dq), mean_squared(e) - mean_squared(model(q + dq) - rho))
+
+
+def test_adapt_action_ridge_follows_the_gain_ratio():
+    from pixelai.free_energy import adapt_action_ridge
+
+    ridge = torch.tensor([0.0, 0.04, 1.0, 0.04, 0.02, 0.04, 0.04])
+    actual = torch.tensor([0.0, -1.0, 0.1, 1.0, 1.0, 0.5, 5e-6])
+    predicted = torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1e-5])
+    new = adapt_action_ridge(ridge, actual, predicted, floor=2e-5, base=0.0, start=0.01, largest=1.0)
+    # no fall: up from 0 to start; a rise: x4; at the top it stays; as predicted: /4; below start:
+    # back to base; ratio 1/2: unchanged; predicted fall under the floor: not judged
+    torch.testing.assert_close(new, torch.tensor([0.01, 0.16, 1.0, 0.01, 0.0, 0.04, 0.04]))
+    assert float(adapt_action_ridge(torch.tensor([0.05]), torch.tensor([1.0]), torch.tensor([1.0]), floor=2e-5,
+                                    base=0.05, start=0.01, largest=1.0)) == pytest.approx(0.05)  # never below action_ridge
+
+
+class FlippedWeakJointModel(LinearModel):
+    """LinearModel whose second joint the image shows weakly (column x 0.03); flip=True: with the
+    opposite sign, the world that the agent's unflipped model gets wrong."""
+
+    def __init__(self, flip=False):
+        super().__init__()
+        self.A[:, 1] *= -0.03 if flip else 0.03
+
+
+TRUST_PARAMS = InferenceParams(sigma_v=0.05, beta=2.0, k=1e-3, dt=0.05, action_damping=2.0, min_command=0.0)
+
+
+def _trust_run(world_models, window, q0, goal, steps=400):
+    agent = ActiveInferenceAgent(FlippedWeakJointModel(), TRUST_PARAMS, method="newton", action_error="goal",
+                                 action_trust_window=window, action_trust_floor=1e-12)  # the toy's tiny errors
+    worlds = [IntegratorWorld(m) for m in world_models]
+    return run_closed_loop(agent, worlds, q0, goal, steps, mu0=torch.as_tensor(np.atleast_2d(q0))), agent
+
+
+def test_action_trust_window_leaves_a_world_that_answers_the_model_alone():
+    plain, _ = _trust_run([FlippedWeakJointModel()], 0, Q0, GOAL)
+    trusted, agent = _trust_run([FlippedWeakJointModel()], 10, Q0, GOAL)
+    np.testing.assert_array_equal(trusted.q, plain.q)
+    assert float(agent.action_ridges[0]) == 0.0
+
+
+def test_action_trust_window_damps_the_direction_the_world_does_not_answer():
+    """The world shows joint 2 with the opposite sign of the model's: the plain Newton action runs
+    joint 2 away from its goal, the adapted ridge holds it while joint 1 still reaches its goal.
+    In a batch, a trial whose world agrees with the model keeps the plain action."""
+    q0, goal = np.array([[0.0, 0.0], [0.0, 0.0]]), np.array([[0.1, 0.0], [0.1, 0.0]])
+    worlds = [FlippedWeakJointModel(flip=True), FlippedWeakJointModel()]
+    plain, _ = _trust_run(worlds, 0, q0, goal, steps=800)
+    trusted, agent = _trust_run(worlds, 10, q0, goal, steps=800)
+    assert abs(plain.q[-1, 0, 1]) > 0.5
+    assert abs(trusted.q[-1, 0, 1]) < 0.1 * abs(plain.q[-1, 0, 1])
+    assert abs(trusted.q[-1, 0, 0] - 0.1) < 0.01
+    assert float(agent.action_ridges[0]) > 0.0 and float(agent.action_ridges[1]) == 0.0
+    np.testing.assert_array_equal(trusted.q[:, 1], plain.q[:, 1])
+    agent.keep([0])
+    assert agent.action_ridges.shape == (1,)
+
+
+@pytest.mark.parametrize("kw", [dict(action_trust_window=-1), dict(action_trust_window=2.5),
+                                dict(action_trust_window=10, action_error="prediction"),
+                                dict(action_trust_window=10, method="gradient")])
+def test_action_trust_window_is_validated(kw):
+    with pytest.raises(ValueError, match="action_trust_window"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})

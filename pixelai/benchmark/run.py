@@ -46,6 +46,8 @@ class BenchmarkConfig:
     action_error: what the action descends (ActiveInferenceAgent): "goal" (the observation's
     error to the goal image, the project's default) or "prediction" (the paper's x - g(mu)).
     action_ridge: the ridge on the action's Newton metric (method "newton", ActiveInferenceAgent).
+    action_trust_window: steps between the action ridge's adaptations to the gain ratio (method
+    "newton", action_error "goal", ActiveInferenceAgent); 0: off.
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -63,6 +65,7 @@ class BenchmarkConfig:
     jacobian_tol: float = 0.0
     action_error: str = "goal"
     action_ridge: float = 0.0
+    action_trust_window: int = 0
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -85,6 +88,12 @@ class BenchmarkConfig:
         if self.action_ridge > 0 and self.method != "newton":
             raise ValueError(f"Expected action_ridge only with method 'newton' (it regularises the Newton metric); "
                              f"got action_ridge={self.action_ridge} with method {self.method!r}")
+        if isinstance(self.action_trust_window, bool) or not isinstance(self.action_trust_window, int) \
+                or self.action_trust_window < 0:
+            raise ValueError(f"Expected action_trust_window an int >= 0 (steps); got {self.action_trust_window!r}")
+        if self.action_trust_window and (self.method != "newton" or self.action_error != "goal"):
+            raise ValueError("Expected action_trust_window only with method 'newton' and action_error 'goal'; got "
+                             f"method {self.method!r}, action_error {self.action_error!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -112,7 +121,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-ADDED_SETTINGS = {"action_ridge": 0.0}
+ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -154,6 +163,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
+                         action_trust_window=cfg.action_trust_window,
                          noise_seed=_noise_seed(cfg, level, chunk))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
