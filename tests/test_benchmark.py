@@ -101,6 +101,17 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=10))
 
 
+def test_chunks_recorded_before_a_curve_existed_still_merge(tmp_path):
+    from pixelai.benchmark.run import load_results
+
+    (tmp_path / "chunks").mkdir()
+    old = {"q": np.zeros((2, 4)), "joint_error": np.ones((5, 2), np.float32), "seconds": np.float64(1.0)}
+    np.savez(tmp_path / "chunks" / "m_action_L1_000.npz", **old)
+    np.savez(tmp_path / "chunks" / "m_action_L1_001.npz", **old, action_ridge=np.zeros((5, 3), np.float32))
+    merged = load_results(tmp_path, "m", "action", 1)
+    assert merged["joint_error"].shape == (5, 4) and merged["q"].shape == (4, 4) and "action_ridge" not in merged
+
+
 def test_model_options_from_the_command_line():
     import argparse
 

@@ -287,10 +287,10 @@ def load_results(out: Path, name: str, task: str, level: int) -> dict | None:
         return None
     parts = [dict(np.load(f, allow_pickle=False)) for f in files]
     merged = {}
-    for key in parts[0]:
+    for key in [k for k in parts[0] if all(k in p for p in parts)]:  # chunks recorded before a curve existed lack it
         if parts[0][key].ndim == 0:
             merged[key] = [p[key] for p in parts]
-        elif key in ("visual_error", "joint_error", "belief_error"):
+        elif key in ("visual_error", "joint_error", "belief_error", "action_ridge"):
             merged[key] = np.concatenate([p[key] for p in parts], axis=1)
         else:
             merged[key] = np.concatenate([p[key] for p in parts], axis=0)

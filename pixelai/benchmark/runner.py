@@ -58,8 +58,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     noise_seed: restart the world's pixel noise from it first (the result then depends only on
     the trials and the seed, not on what the world rendered before).
     Returns q and mu (B, 4) at the end, steps (B,), failed (B,), visual_error (T, B) (x - g(mu)),
-    joint_error (T, B) = ||q_t - q_goal|| and belief_error (T, B) = ||mu_t - q_goal|| in degrees
-    (carried forward after a stop).
+    joint_error (T, B) = ||q_t - q_goal|| and belief_error (T, B) = ||mu_t - q_goal|| in degrees,
+    action_ridge (T, B) each trial's action ridge after the step (carried forward after a stop).
     """
     from renderers.nao_world import apply_velocity
 
@@ -78,6 +78,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     vis = np.full((steps, batch), np.nan)
     jerr = np.full((steps, batch), np.nan)
     berr = np.full((steps, batch), np.nan)
+    ridge = np.full((steps, batch), np.nan)
     for t in range(steps):
         obs = np.stack([world.reset(qi) for qi in q[ids]])
         out = agent.step(torch.as_tensor(obs, device=device))
@@ -89,6 +90,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
         vis[t, ids] = out.visual_error.double().cpu().numpy()
         jerr[t, ids] = np.degrees(np.linalg.norm(q[ids] - q_goal[ids], axis=1))
         berr[t, ids] = np.degrees(np.linalg.norm(mu[ids] - q_goal[ids], axis=1))
+        ridge[t, ids] = agent.action_ridges.double().cpu().numpy()
         failed = out.failed.cpu().numpy()
         done = failed | ((still[ids] >= patience) & (t + 1 >= min_steps) if early_exit else failed)
         if progress is not None:
@@ -105,4 +107,4 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     failed_all = np.isnan(mu).any(axis=1)
     return {"q": q, "mu": mu, "steps": out_steps, "failed": failed_all, "messages": list(agent.messages),
             "visual_error": _forward_fill(vis).astype(np.float32), "joint_error": _forward_fill(jerr).astype(np.float32),
-            "belief_error": _forward_fill(berr).astype(np.float32)}
+            "belief_error": _forward_fill(berr).astype(np.float32), "action_ridge": _forward_fill(ridge).astype(np.float32)}
