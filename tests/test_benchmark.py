@@ -83,6 +83,9 @@ def test_config_is_validated():
         BenchmarkConfig(action_error="prediction", action_trust_window=10)
     with pytest.raises(ValueError, match="action_trust_window an int"):
         BenchmarkConfig(action_trust_window=-5)
+    assert BenchmarkConfig().action_trust_window == 10  # the default, recorded resolved
+    assert BenchmarkConfig(method="gradient").action_trust_window == 0
+    assert BenchmarkConfig(action_error="prediction").to_json()["action_trust_window"] == 0
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
@@ -90,7 +93,7 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    cfg = BenchmarkConfig()
+    cfg = BenchmarkConfig(action_trust_window=0)  # what runs before the setting existed did
     old = cfg.to_json()
     del old["action_ridge"], old["action_trust_window"]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))

@@ -39,10 +39,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--action-ridge", type=float, default=0.0,
                     help="action with --method newton: ridge on the action's Newton metric, a fraction of its "
                          "mean diagonal (see ActiveInferenceAgent; default: %(default)s)")
-    ap.add_argument("--action-trust-window", type=int, default=0,
+    ap.add_argument("--action-trust-window", type=int, default=None,
                     help="action with --method newton and --action-error goal: adapt each trial's action ridge "
                          "every this many steps to how well the observed error to the goal fell against the "
-                         "model's prediction (see ActiveInferenceAgent); 0: off (default: %(default)s)")
+                         "model's prediction (see ActiveInferenceAgent); 0: off (default: 10 with newton and "
+                         "goal, else 0)")
     ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")

@@ -33,6 +33,7 @@ from .runner import run_action, run_perception
 from .trials import TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
+DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,8 @@ class BenchmarkConfig:
     error to the goal image, the project's default) or "prediction" (the paper's x - g(mu)).
     action_ridge: the ridge on the action's Newton metric (method "newton", ActiveInferenceAgent).
     action_trust_window: steps between the action ridge's adaptations to the gain ratio (method
-    "newton", action_error "goal", ActiveInferenceAgent); 0: off.
+    "newton", action_error "goal", ActiveInferenceAgent); 0: off; None (default): 10 with method
+    "newton" and action_error "goal", else 0 (the value is recorded resolved).
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -65,7 +67,7 @@ class BenchmarkConfig:
     jacobian_tol: float = 0.0
     action_error: str = "goal"
     action_ridge: float = 0.0
-    action_trust_window: int = 0
+    action_trust_window: int | None = None
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -88,6 +90,9 @@ class BenchmarkConfig:
         if self.action_ridge > 0 and self.method != "newton":
             raise ValueError(f"Expected action_ridge only with method 'newton' (it regularises the Newton metric); "
                              f"got action_ridge={self.action_ridge} with method {self.method!r}")
+        if self.action_trust_window is None:
+            default = DEFAULT_TRUST_WINDOW if self.method == "newton" and self.action_error == "goal" else 0
+            object.__setattr__(self, "action_trust_window", default)
         if isinstance(self.action_trust_window, bool) or not isinstance(self.action_trust_window, int) \
                 or self.action_trust_window < 0:
             raise ValueError(f"Expected action_trust_window an int >= 0 (steps); got {self.action_trust_window!r}")
