@@ -203,12 +203,12 @@ def test_workers_take_the_longest_chunks_first():
 
 
 # Measured on this reduced run with the shipped decoder (stage 5, test MSE 0.000836), 2-core CPU,
-# one thread: decoder perception mean MAE 0.86 / 0.86 deg (L1 / L2), action success 6/6 and 5/6
-# (with the paper's action error x - g(mu): 6/6 and 2/6; 250 steps are short for level 2);
-# silhouette perception 0.83 / 0.83 deg, action success 6/6 and 4/6 (paper's: 6/6 and 2/6). The
-# full run (50 x 10 trials, README) measured mean MAE 1.30 / 1.59 (decoder) and 0.94 / 1.80
-# (silhouette), action success 90.2 / 84.8 % (decoder; 50 x 1 trials: 86 / 84 %) and, on 50 x 1
-# trials, 98 / 94 % (silhouette): the
+# one thread: decoder perception mean MAE 0.86 / 0.86 deg (L1 / L2), action success 6/6 and 6/6
+# with the default trust window (without it 6/6 and 5/6; with the paper's action error x - g(mu):
+# 6/6 and 2/6; 250 steps are short for level 2); silhouette perception 0.83 / 0.83 deg, action
+# success 6/6 and 4/6 with or without the window (paper's: 6/6 and 2/6). The full run (50 x 10
+# trials, README) measured mean MAE 1.30 / 1.59 (decoder) and 0.94 / 1.80 (silhouette), action
+# success 90.2 / 85.4 % (decoder) and 97.8 / 95.0 % (silhouette): the
 # thresholds add a margin (one trial for the action) to the reduced run's values and stay below
 # the full run's means.
 PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.1, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
