@@ -171,8 +171,8 @@ def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3, rid
     """(J^T J + damping diag(J^T J) + eps)^-1 J^T r (B, n) rad, for J (B, P, n), r (B, ...) with P values.
 
     damping: a float or a (B,) tensor (Levenberg-Marquardt); ridge (a float or (B,)): adds
-    ridge * mean(diag J^T J) I (Tikhonov, the same in every direction, so it also damps a weak combination of joints that the
-    per-joint damping leaves alone).
+    ridge * mean(diag J^T J) I (Tikhonov, the same in every direction, so it also damps a weak
+    combination of joints that the per-joint damping leaves alone).
 
     Under the Laplace approximation J^T Sigma_v^-1 J is the precision of q(z); its inverse turns
     a gradient J^T r into a displacement in radians, the same in every direction.
