@@ -243,3 +243,15 @@ def test_perception_error_breakdown_known_answer(monkeypatch):
     assert out["mean_abs_core_bias_deg"]["LShoulderPitch"] == 1.0  # (2 + 0) / 2
     assert out["mean_within_core_std_deg"]["LShoulderPitch"] == 0.25  # (0 + 0.5) / 2
     assert out["mae_deg"]["LShoulderPitch"] == 1.25 and out["cores"] == 2
+
+
+def test_action_runs_compare_known_answer(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from action_runs_compare import run_figures
+
+    # (largest joint error deg, success, steps): a success, a near failure, a far one that ran every step
+    out = run_figures({0: (0.5, True, 100), 1: (3.0, False, 200), 2: (60.0, False, 1500)}, 45.0, 1500)
+    assert out == {"trials": 3, "success_rate": 0.3333, "failures": 2, "failures_beyond_45deg": 1,
+                   "ran_every_step": 1, "steps": 1800}
