@@ -5,8 +5,8 @@
 Reference: one trial at a time, every one of the 1500 steps, the paper's gradient update with
 its action error x - g(mu) (as the released code ran it). Then the same trials in one batch:
 the same update with the benchmark's stop (a trial ends once its arm has been still for 30
-steps), and the benchmark's default (the Laplace-Newton update, action error x - rho, the same
-stop). Every run starts the world's pixel noise from the same seed. Prints times, ratios
+steps), and the benchmark's default (the Laplace-Newton update, action error x - rho seen
+through the default blur, the default trust window, the same stop). Every run starts the world's pixel noise from the same seed. Prints times, ratios
 against the reference, trial-steps and success rates (every joint within 2 deg of the goal);
 saves JSON.
 """
@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pixelai import load_forward_model  # noqa: E402
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.params import benchmark_params  # noqa: E402
+from pixelai.benchmark.run import BenchmarkConfig  # noqa: E402
 from pixelai.benchmark.runner import run_action  # noqa: E402
 from pixelai.benchmark.trials import TrialConfig, build_trial_set  # noqa: E402
 from pixelai.data import git_commit  # noqa: E402
@@ -54,6 +55,7 @@ def main(argv=None):
     gradient = benchmark_params(args.model, "action", args.level, "gradient")
     newton = benchmark_params(args.model, "action", args.level, "newton")
     noise_seed = args.seed + 1
+    default = BenchmarkConfig()
 
     def run(rows, params, **kw):
         return run_action(model, world, goals[rows], truth[rows], starts[rows], params, args.steps,
@@ -74,7 +76,9 @@ def main(argv=None):
         runs = {
             "gradient_batched_stop": timed(lambda: run(slice(None), gradient, method="gradient",
                                                        action_error="prediction")),
-            "newton_goal_batched_stop": timed(lambda: run(slice(None), newton, method="newton", action_error="goal")),
+            "newton_goal_batched_stop": timed(lambda: run(slice(None), newton, method="newton", action_error="goal",
+                                                          action_trust_window=default.action_trust_window,
+                                                          action_blur=default.action_blur)),
         }
     report = {"model": args.model, "level": args.level, "trials": len(starts), "steps": args.steps,
               "seed": args.seed, "commit": git_commit(), "machine": platform.platform(),

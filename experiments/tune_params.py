@@ -56,6 +56,8 @@ def main(argv=None):
                     help="ridges on the action's Newton metric to try (fraction of its mean diagonal; newton only)")
     ap.add_argument("--action-trust-window", nargs="+", type=int, default=[0],
                     help="action ridge adaptation windows to try (steps; newton with --action-error goal; 0: off)")
+    ap.add_argument("--action-blur", nargs="+", type=float, default=[0.0],
+                    help="blur stds of the action's goal error to try (pixels; with --action-error goal; 0: off)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -76,11 +78,11 @@ def main(argv=None):
 
         world = NaoWorld(noise_std=ts.config.noise_std, seed=args.seed + 1)
     grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k, args.action_ridge,
-                             args.action_trust_window)
-    for method, sigma_v, beta, damping, k, ridge, window in grid:
+                             args.action_trust_window, args.action_blur)
+    for method, sigma_v, beta, damping, k, ridge, window, blur in grid:
         if (ridge or window) and (method != "newton" or args.task != "action"):
             continue
-        if window and args.action_error != "goal":
+        if ((window or blur) and args.action_error != "goal") or (blur and args.task != "action"):
             continue
         change = {"sigma_v": sigma_v}
         if k is not None:
@@ -99,12 +101,13 @@ def main(argv=None):
             r = run_action(model, world, images, truth, starts, params, args.steps or 600, method=method,
                            jacobian_tol=args.jacobian_tol if method == "newton" else 0.0,
                            action_error=args.action_error, action_ridge=ridge, action_trust_window=window,
-                           noise_seed=args.seed + 1)
+                           action_blur=blur, noise_seed=args.seed + 1)
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0
-        print(f"method={method} {change} action_ridge={ridge} action_trust_window={window}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
-        rows.append({"method": method, "action_ridge": ridge, "action_trust_window": window, "params": asdict(params), "summary": s, "seconds": seconds})
+        print(f"method={method} {change} action_ridge={ridge} action_trust_window={window} action_blur={blur}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
+        rows.append({"method": method, "action_ridge": ridge, "action_trust_window": window, "action_blur": blur,
+                     "params": asdict(params), "summary": s, "seconds": seconds})
     if world is not None:
         world.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)

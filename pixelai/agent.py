@@ -22,6 +22,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           clip_action, euler_step, error_to_goal, gate_command, jacobian_forward, mean_squared,
                           metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
+from .image_blur import GaussianBlur
 from .inference_params import InferenceParams
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
                          eval_mode, gradient_scale, joint_bounds)
@@ -95,6 +96,13 @@ class ActiveInferenceAgent:
     A trial whose arm moves as the model expects keeps the plain Newton action; one whose
     commands the image does not answer (a direction the model sees wrongly, a joint at its limit)
     has them damped.
+    action_blur (action_error "goal"; pixels, 0: off): the action descends the goal error seen
+    through a Gaussian low-pass B of this std (`image_blur.GaussianBlur`): e_rho becomes B (x - rho)
+    and the Newton metric and predictions use B J (the gradient method's term is J^T B (B e_rho));
+    the trust window judges that blurred error. An arm whose silhouette has left the goal's still
+    gets a pull from the blurred edges, and the small mismatches between the model's image and
+    the world's, which B smooths away, no longer pull it aside: on the decoder's level-2 tuning
+    trials it turned local minima into successes (README). The fixed point x = rho is the same.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
@@ -102,7 +110,7 @@ class ActiveInferenceAgent:
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
                  max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
-                 action_trust_window: int = 0, action_trust_floor: float = 2e-5):
+                 action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -126,6 +134,13 @@ class ActiveInferenceAgent:
                              f"method={method!r}, action_error={action_error!r}")
         if not (math.isfinite(action_trust_floor) and action_trust_floor > 0):
             raise ValueError(f"Expected action_trust_floor > 0; got {action_trust_floor}")
+        if isinstance(action_blur, bool) or not isinstance(action_blur, (int, float)) \
+                or not (math.isfinite(action_blur) and action_blur >= 0):
+            raise ValueError(f"Expected action_blur >= 0 (pixels); got {action_blur!r}")
+        if action_blur and action_error != "goal":
+            raise ValueError(f"Expected action_blur only with action_error='goal'; got action_error={action_error!r}")
+        self.action_blur = float(action_blur)
+        self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window
         self.action_trust_floor = action_trust_floor
         self.action_error = action_error
@@ -210,6 +225,11 @@ class ActiveInferenceAgent:
                                                p.error_threshold)
                 with_attractor = goal is not None and p.beta > 0
                 e_rho = error_to_goal(x, goal) if goal is not None and self.action_error == "goal" else None
+                jac_rho, rho_weight = jac, e_rho  # the action's Jacobian, and its backward pass's weight
+                if self._blur is not None and e_rho is not None:
+                    e_rho = self._blur(e_rho)
+                    rho_weight = self._blur(e_rho)
+                    jac_rho = None if jac is None else self._blur.jacobian(jac, x.shape[1:])
                 more = e_rho is not None  # a third product on the same graph follows
                 trust = bool(self.action_trust_window) and e_rho is not None
                 ridge = self._trust_ridge(rows, mean_squared(e_rho)) if trust else self.action_ridge
@@ -219,12 +239,12 @@ class ActiveInferenceAgent:
                                                                   retain_graph=with_attractor or more))
                         pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0, retain_graph=more)) \
                             if with_attractor else None
-                        drive = None if e_rho is None else solve_metric(jac, perception_term(g, leaf, e_rho, 1.0),
-                                                                                ridge=ridge)
+                        drive = None if e_rho is None else solve_metric(
+                            jac_rho, perception_term(g, leaf, rho_weight, 1.0), ridge=ridge)
                     else:
                         shift = metric_solve(jac, e_v)
                         pull = metric_solve(jac, goal - g) if with_attractor else None
-                        drive = None if e_rho is None else metric_solve(jac, e_rho, ridge=ridge)
+                        drive = None if e_rho is None else metric_solve(jac_rho, e_rho, ridge=ridge)
                     term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
                     attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
                     act = term if drive is None else drive.clamp(-self.max_step, self.max_step) / sigma[:, None]
@@ -232,7 +252,7 @@ class ActiveInferenceAgent:
                     term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor or more)
                     attr = attractor_term(g, leaf, goal, p.beta, p.sigma_mu, retain_graph=more) \
                         if with_attractor else None
-                    act = term if e_rho is None else perception_term(g, leaf, e_rho, sigma)
+                    act = term if e_rho is None else perception_term(g, leaf, rho_weight, sigma)
             if self._scale is not None:
                 term, act = to_normalized(term, self._scale), to_normalized(act, self._scale)
                 attr = None if attr is None else to_normalized(attr, self._scale)
@@ -254,7 +274,7 @@ class ActiveInferenceAgent:
             self._store(rows, new_mu, new_a, sigma, adapted, bad)
             if trust:
                 sent = gate_command(new_a, p.dt, p.min_command) * p.dt
-                self._put(self._window_fall, rows, live(self._window_fall) + predicted_error_reduction(jac, e_rho, sent))
+                self._put(self._window_fall, rows, live(self._window_fall) + predicted_error_reduction(jac_rho, e_rho, sent))
             self._put(visual_error, rows, err)
             if goal_error is not None:
                 self._put(goal_error, rows, mean_squared(goal - g.detach()))

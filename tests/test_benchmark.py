@@ -86,6 +86,13 @@ def test_config_is_validated():
     assert BenchmarkConfig().action_trust_window == 10  # the default, recorded resolved
     assert BenchmarkConfig(method="gradient").action_trust_window == 0
     assert BenchmarkConfig(action_error="prediction").to_json()["action_trust_window"] == 0
+    with pytest.raises(ValueError, match="action_blur only with action_error 'goal'"):
+        BenchmarkConfig(action_error="prediction", action_blur=2.0)
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="action_blur >= 0"):
+            BenchmarkConfig(action_blur=bad)
+    assert BenchmarkConfig().action_blur == 2.0 and BenchmarkConfig(method="gradient").action_blur == 0.0
+    assert BenchmarkConfig(action_error="prediction").to_json()["action_blur"] == 0.0
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
@@ -93,15 +100,17 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    cfg = BenchmarkConfig(action_trust_window=0)  # what runs before the setting existed did
+    cfg = BenchmarkConfig(action_trust_window=0, action_blur=0.0)  # what runs before the settings existed did
     old = cfg.to_json()
-    del old["action_ridge"], old["action_trust_window"]
+    del old["action_ridge"], old["action_trust_window"], old["action_blur"]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(action_ridge=0.01))
     with pytest.raises(ValueError, match="same configuration"):
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=10))
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=10, action_blur=0.0))
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, action_blur=2.0))
 
 
 def test_chunks_recorded_before_a_curve_existed_still_merge(tmp_path):

@@ -7,7 +7,7 @@ import torch
 
 from pixelai import ActiveInferenceAgent, DivergenceError, ForwardModel, InferenceParams, run_closed_loop
 
-from .toy_models import LinearModel, PoisonModel
+from .toy_models import TWO_JOINTS, LinearModel, PoisonModel
 
 
 class IntegratorWorld:
@@ -429,4 +429,67 @@ def test_action_trust_window_damps_the_direction_the_world_does_not_answer():
                                 dict(action_trust_window=10, method="gradient")])
 def test_action_trust_window_is_validated(kw):
     with pytest.raises(ValueError, match="action_trust_window"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})
+
+
+class BlobModel(ForwardModel):
+    """A narrow Gaussian blob (std 1 px) on a 9 x 40 image whose column is 10 + 50 mu_0 and row
+    4 + 10 mu_1: a silhouette that has left the goal's has no overlap with it to pull on."""
+
+    joint_names = TWO_JOINTS
+    image_shape = (9, 40)
+
+    def predict(self, mu):
+        rows = torch.arange(9, dtype=mu.dtype).view(1, 9, 1)
+        cols = torch.arange(40, dtype=mu.dtype).view(1, 1, 40)
+        u, v = (10 + 50 * mu[:, 0]).view(-1, 1, 1), (4 + 10 * mu[:, 1]).view(-1, 1, 1)
+        return torch.exp(-0.5 * ((cols - u) ** 2 + (rows - v) ** 2)).unsqueeze(1)
+
+
+BLOB_PARAMS = InferenceParams(sigma_v=0.05, beta=2.0, k=0.1, dt=0.05, action_damping=2.0, min_command=0.0)
+
+
+def _blob_run(blur, steps=600):
+    agent = ActiveInferenceAgent(BlobModel(), BLOB_PARAMS, method="newton", action_error="goal", action_blur=blur)
+    q0, goal = np.array([0.0, 0.0]), np.array([0.2, 0.0])  # 10 px apart
+    return run_closed_loop(agent, [IntegratorWorld(BlobModel())], q0, goal, steps, mu0=torch.zeros(1, 2, dtype=torch.float64))
+
+
+def test_action_blur_pulls_a_silhouette_that_does_not_overlap_the_goal():
+    """Plain goal error: J^T (x - rho) = 0 where the blobs do not overlap, the arm stays put.
+    Blurred (4 px): the spread edges overlap, the arm reaches the goal, and x = rho stays the fixed point."""
+    plain = _blob_run(0.0)
+    assert np.abs(plain.q[-1, 0] - plain.q[0, 0]).max() < 1e-3
+    blurred = _blob_run(4.0)
+    np.testing.assert_allclose(blurred.q[-1, 0], [0.2, 0.0], atol=1e-3)
+    assert blurred.goal_image_error[-1, 0] < 1e-6
+
+
+@pytest.mark.parametrize("method", ["newton", "gradient"])
+def test_action_blur_descends_the_blurred_error(method):
+    """First action with action_blur s: Newton (BJ)^T (BJ) displacement on B (x - rho), or the
+    gradient J^T B B (x - rho), B the filter's matrix."""
+    from pixelai.image_blur import GaussianBlur
+
+    model = LinearModel(image_shape=(6, 8))
+    params = InferenceParams(sigma_v=1.0, k=1.0, beta=0.0, dt=0.1, min_command=0.0)
+    q0 = torch.tensor([[0.0, 0.0]], dtype=torch.float64)
+    offset = torch.tensor([[0.01, -0.02]], dtype=torch.float64)
+    agent = ActiveInferenceAgent(model, params, method=method, action_error="goal", action_blur=1.5)
+    agent.reset(q0, goal=model(q0 - offset).detach())
+    agent.step(model(q0).detach())
+    b = GaussianBlur(1.5)(torch.eye(48, dtype=torch.float64).reshape(48, 1, 6, 8)).reshape(48, 48).T
+    bj, e = b @ model.A, model.A @ offset[0]
+    if method == "newton":
+        h = bj.T @ bj
+        act = torch.linalg.solve(h + torch.diag(1e-3 * torch.diagonal(h)), bj.T @ (b @ e))
+    else:
+        act = model.A.T @ (b @ (b @ e))
+    torch.testing.assert_close(agent.a[0], -params.dt ** 2 / params.sigma_v * act, rtol=1e-6, atol=1e-15)
+
+
+@pytest.mark.parametrize("kw", [dict(action_blur=-1.0), dict(action_blur=float("nan")), dict(action_blur=True),
+                                dict(action_blur=2.0, action_error="prediction")])
+def test_action_blur_is_validated(kw):
+    with pytest.raises(ValueError, match="action_blur"):
         ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})

@@ -34,6 +34,7 @@ from .trials import TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
+DEFAULT_ACTION_BLUR = 2.0  # pixels; measured on the tuning set and the full benchmark (README)
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,9 @@ class BenchmarkConfig:
     action_trust_window: steps between the action ridge's adaptations to the gain ratio (method
     "newton", action_error "goal", ActiveInferenceAgent); 0: off; None (default): 10 with method
     "newton" and action_error "goal", else 0 (the value is recorded resolved).
+    action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
+    error to the goal (action_error "goal", ActiveInferenceAgent); 0: off; None (default): 2 with
+    method "newton" and action_error "goal", else 0 (recorded resolved).
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -68,6 +72,7 @@ class BenchmarkConfig:
     action_error: str = "goal"
     action_ridge: float = 0.0
     action_trust_window: int | None = None
+    action_blur: float | None = None
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -99,6 +104,16 @@ class BenchmarkConfig:
         if self.action_trust_window and (self.method != "newton" or self.action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
+        if self.action_blur is None:
+            default = DEFAULT_ACTION_BLUR if self.method == "newton" and self.action_error == "goal" else 0.0
+            object.__setattr__(self, "action_blur", default)
+        if isinstance(self.action_blur, bool) or not isinstance(self.action_blur, (int, float)) \
+                or not (math.isfinite(self.action_blur) and self.action_blur >= 0):
+            raise ValueError(f"Expected action_blur >= 0 (pixels); got {self.action_blur!r}")
+        object.__setattr__(self, "action_blur", float(self.action_blur))
+        if self.action_blur and self.action_error != "goal":
+            raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
+                             f"with action_error {self.action_error!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -126,7 +141,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0}
+ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -168,7 +183,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
-                         action_trust_window=cfg.action_trust_window,
+                         action_trust_window=cfg.action_trust_window, action_blur=cfg.action_blur,
                          noise_seed=_noise_seed(cfg, level, chunk))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth

@@ -50,11 +50,11 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                steps: int, *, early_exit: bool = True, patience: int = 30, min_steps: int = 50, device="cpu",
                method: str = "gradient", jacobian_tol: float = 0.0, noise_seed: int | None = None,
                action_error: str = "prediction", action_ridge: float = 0.0, action_trust_window: int = 0,
-               progress=None) -> dict:
+               action_blur: float = 0.0, progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
-    action_trust_window: see ActiveInferenceAgent.
+    action_trust_window, action_blur: see ActiveInferenceAgent.
     noise_seed: restart the world's pixel noise from it first (the result then depends only on
     the trials and the seed, not on what the world rendered before).
     Returns q and mu (B, 4) at the end, steps (B,), failed (B,), visual_error (T, B) (x - g(mu)),
@@ -67,7 +67,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     if noise_seed is not None and batch:
         world.reset(q0[0], seed=noise_seed)
     agent = ActiveInferenceAgent(model, params, method=method, jacobian_tol=jacobian_tol, action_error=action_error,
-                                 action_ridge=action_ridge, action_trust_window=action_trust_window)
+                                 action_ridge=action_ridge, action_trust_window=action_trust_window,
+                                 action_blur=action_blur)
     agent.reset(torch.as_tensor(q0, dtype=torch.float32, device=device),
                 goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device))
     q = np.asarray(q0, dtype=np.float64).copy()
