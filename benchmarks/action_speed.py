@@ -5,10 +5,10 @@
 Reference: one trial at a time, every one of the 1500 steps, the paper's gradient update with
 its action error x - g(mu) (as the released code ran it). Then the same trials in one batch:
 the same update with the benchmark's stop (a trial ends once its arm has been still for 30
-steps), and the benchmark's default (the Laplace-Newton update, action error x - rho seen
-through the default blur, the default trust window, the same stop). Every run starts the world's pixel noise from the same seed. Prints times, ratios
-against the reference, trial-steps and success rates (every joint within 2 deg of the goal);
-saves JSON.
+steps), and the benchmark's default (the Laplace-Newton update, action error x - rho, its
+trust window and blur, the same stop). Every run starts the world's pixel noise from the same
+seed. Prints times, ratios against the reference, trial-steps and success rates (every joint
+within 2 deg of the goal); saves JSON.
 """
 
 from __future__ import annotations

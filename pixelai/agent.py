@@ -101,8 +101,9 @@ class ActiveInferenceAgent:
     and the Newton metric and predictions use B J (the gradient method's term is J^T B (B e_rho));
     the trust window judges that blurred error. An arm whose silhouette has left the goal's still
     gets a pull from the blurred edges, and the small mismatches between the model's image and
-    the world's, which B smooths away, no longer pull it aside: on the decoder's level-2 tuning
-    trials it turned local minima into successes (README). The fixed point x = rho is the same.
+    the world's, which B smooths away, weigh less. The fixed point x = rho is the same. With
+    the decoder, 2 px raised success on the tuning trials and cut the steps, but left the full
+    benchmark's success as it was (README), so 0 (off) is the default.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
@@ -228,7 +229,7 @@ class ActiveInferenceAgent:
                 jac_rho, rho_weight = jac, e_rho  # the action's Jacobian, and its backward pass's weight
                 if self._blur is not None and e_rho is not None:
                     e_rho = self._blur(e_rho)
-                    rho_weight = self._blur(e_rho)
+                    rho_weight = self._blur(e_rho) if reuse or self.method != "newton" else None
                     jac_rho = None if jac is None else self._blur.jacobian(jac, x.shape[1:])
                 more = e_rho is not None  # a third product on the same graph follows
                 trust = bool(self.action_trust_window) and e_rho is not None

@@ -3,6 +3,7 @@
 The filter B is a separable convolution with a sampled, normalised Gaussian and zero padding,
 so it is linear and symmetric (B^T = B): descending the blurred error mean((B e)^2) with the
 blurred Jacobian B J is descending e^T B^2 e, whose gradient J^T B (B e) one backward pass gives.
+It runs as two matrix products with banded (H, H) and (W, W) matrices, one per axis.
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ from __future__ import annotations
 import math
 
 import torch
-from torch.nn import functional
 
 
 class GaussianBlur:
@@ -26,21 +26,32 @@ class GaussianBlur:
         taps = torch.arange(-self.radius, self.radius + 1, dtype=torch.float64)
         kernel = torch.exp(-0.5 * (taps / self.sigma) ** 2)
         self._kernel = kernel / kernel.sum()
+        self._bands: dict = {}
+
+    def band(self, size: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
+        """The 1-D filter along an axis of `size` pixels as a symmetric banded (size, size) matrix."""
+        key = (size, dtype, torch.device(device))
+        if key not in self._bands:
+            offset = torch.arange(size)[None] - torch.arange(size)[:, None]
+            inside = offset.abs() <= self.radius
+            band = torch.where(inside, self._kernel[(offset + self.radius).clamp(0, 2 * self.radius)], 0.0)
+            self._bands[key] = band.to(dtype=dtype, device=device)
+        return self._bands[key]
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         if images.ndim < 2:
             raise ValueError(f"Expected images of shape (..., H, W); got {tuple(images.shape)}")
         h, w = images.shape[-2:]
-        k = self._kernel.to(images.dtype).to(images.device)
-        flat = images.reshape(-1, 1, h, w)
-        flat = functional.conv2d(flat, k.view(1, 1, 1, -1), padding=(0, self.radius))
-        flat = functional.conv2d(flat, k.view(1, 1, -1, 1), padding=(self.radius, 0))
-        return flat.reshape(images.shape)
+        flat = images.reshape(-1, h, w)
+        out = self.band(h, images.dtype, images.device) @ flat @ self.band(w, images.dtype, images.device)
+        return out.reshape(images.shape)
 
     def jacobian(self, jac: torch.Tensor, image_shape) -> torch.Tensor:
         """B J: jac (B, P, n), P = prod(image_shape) with image_shape (..., H, W) -> (B, P, n)."""
         b, p, n = jac.shape
-        if math.prod(image_shape) != p:
+        if len(image_shape) < 2 or math.prod(image_shape) != p:
             raise ValueError(f"Expected a Jacobian with prod({tuple(image_shape)}) rows; got {p}")
-        cols = jac.transpose(1, 2).reshape(b * n, *image_shape)
-        return self(cols).reshape(b, n, p).transpose(1, 2)
+        h, w = image_shape[-2:]
+        rows = self.band(h, jac.dtype, jac.device) @ jac.reshape(-1, h, w * n)  # along H, each column and channel
+        cols = self.band(w, jac.dtype, jac.device) @ rows.reshape(-1, w, n)  # along W
+        return cols.reshape(b, p, n)

@@ -91,8 +91,7 @@ def test_config_is_validated():
     for bad in (-1.0, float("nan"), True):
         with pytest.raises(ValueError, match="action_blur >= 0"):
             BenchmarkConfig(action_blur=bad)
-    assert BenchmarkConfig().action_blur == 2.0 and BenchmarkConfig(method="gradient").action_blur == 0.0
-    assert BenchmarkConfig(action_error="prediction").to_json()["action_blur"] == 0.0
+    assert BenchmarkConfig().action_blur == 0.0 and BenchmarkConfig(action_blur=2).to_json()["action_blur"] == 2.0
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
@@ -100,7 +99,7 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    cfg = BenchmarkConfig(action_trust_window=0, action_blur=0.0)  # what runs before the settings existed did
+    cfg = BenchmarkConfig(action_trust_window=0)  # what runs before the settings existed did
     old = cfg.to_json()
     del old["action_ridge"], old["action_trust_window"], old["action_blur"]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
@@ -108,7 +107,7 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(action_ridge=0.01))
     with pytest.raises(ValueError, match="same configuration"):
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=10, action_blur=0.0))
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=10))
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, action_blur=2.0))
 

@@ -44,10 +44,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "every this many steps to how well the observed error to the goal fell against the "
                          "model's prediction (see ActiveInferenceAgent); 0: off (default: 10 with newton and "
                          "goal, else 0)")
-    ap.add_argument("--action-blur", type=float, default=None,
+    ap.add_argument("--action-blur", type=float, default=0.0,
                     help="action with --action-error goal: the std (pixels) of the Gaussian low-pass through "
                          "which the action sees its error to the goal (see ActiveInferenceAgent); 0: off "
-                         "(default: 2 with newton and goal, else 0)")
+                         "(default: %(default)s)")
     ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")

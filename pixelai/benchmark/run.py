@@ -34,7 +34,6 @@ from .trials import TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
-DEFAULT_ACTION_BLUR = 2.0  # pixels; measured on the tuning set and the full benchmark (README)
 
 
 @dataclass(frozen=True)
@@ -52,8 +51,8 @@ class BenchmarkConfig:
     "newton", action_error "goal", ActiveInferenceAgent); 0: off; None (default): 10 with method
     "newton" and action_error "goal", else 0 (the value is recorded resolved).
     action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
-    error to the goal (action_error "goal", ActiveInferenceAgent); 0: off; None (default): 2 with
-    method "newton" and action_error "goal", else 0 (recorded resolved).
+    error to the goal (action_error "goal", ActiveInferenceAgent); 0 (default): off (2 px gained on
+    the tuning set, not on the full benchmark: README).
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -72,7 +71,7 @@ class BenchmarkConfig:
     action_error: str = "goal"
     action_ridge: float = 0.0
     action_trust_window: int | None = None
-    action_blur: float | None = None
+    action_blur: float = 0.0
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -104,9 +103,6 @@ class BenchmarkConfig:
         if self.action_trust_window and (self.method != "newton" or self.action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
-        if self.action_blur is None:
-            default = DEFAULT_ACTION_BLUR if self.method == "newton" and self.action_error == "goal" else 0.0
-            object.__setattr__(self, "action_blur", default)
         if isinstance(self.action_blur, bool) or not isinstance(self.action_blur, (int, float)) \
                 or not (math.isfinite(self.action_blur) and self.action_blur >= 0):
             raise ValueError(f"Expected action_blur >= 0 (pixels); got {self.action_blur!r}")
