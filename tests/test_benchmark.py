@@ -263,3 +263,18 @@ def test_action_runs_compare_known_answer(monkeypatch):
     out = run_figures({0: (0.5, True, 100), 1: (3.0, False, 200), 2: (60.0, False, 1500)}, 45.0, 1500)
     assert out == {"trials": 3, "success_rate": 0.3333, "failures": 2, "failures_beyond_45deg": 1,
                    "ran_every_step": 1, "steps": 1800}
+
+
+def test_action_failure_landscape_known_answer(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from action_failure_landscape import is_local_minimum, neighbours
+
+    lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 0.2])
+    got = neighbours(np.array([0.0, 0.15]), 0.1, lower, upper)  # +0.1 on joint 2 leaves its limit
+    np.testing.assert_allclose(got, [[0.1, 0.15], [-0.1, 0.15], [0.0, 0.05]])
+    bowl = lambda q: float(((q - [0.5, 0.0]) ** 2).sum())  # noqa: E731
+    for q, expected in (([0.5, 0.0], True), ([0.3, 0.0], False)):
+        q = np.array(q)
+        assert is_local_minimum(bowl(q), np.array([bowl(p) for p in neighbours(q, 0.1, lower, upper)])) is expected
