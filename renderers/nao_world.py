@@ -109,20 +109,27 @@ class NaoWorld:
         self._q = q.copy()
         self._frame = None
 
-    def reset(self, q, *, seed=None) -> np.ndarray:
+    def reset(self, q, *, seed=None, rng: np.random.Generator | None = None) -> np.ndarray:
         """Put the arm at q (rad, within the joint limits) and return the observation.
 
         seed: if given, the pixel-noise generator restarts from it (as Gymnasium's
         ``reset(seed=...)``), so what follows does not depend on what the world rendered before.
+        rng: draw this frame's pixel noise from this generator instead of the world's own (a
+        runner of many trials in one world gives each trial its own stream, so a trial's frames
+        do not depend on the others).
         """
         q = _vector(q, "q")
         bad = (q < _LOWER - 1e-9) | (q > _UPPER + 1e-9)
         if bad.any():
             names = [JOINT_NAMES[i] for i in np.flatnonzero(bad)]
             raise ValueError(f"Expected q within the joint limits {JOINT_LIMITS}; got {q} ({names} outside)")
+        if seed is not None and rng is not None:
+            raise ValueError("Expected seed or rng, not both")
         if seed is not None:
             self.seed, self._rng = seed, np.random.default_rng(seed)
         self._set(np.clip(q, _LOWER, _UPPER))
+        if rng is not None:
+            self._render(rng)
         return self.observation()
 
     def step(self, velocity, dt: float) -> np.ndarray:
@@ -165,7 +172,7 @@ class NaoWorld:
         v = 0.5 - 0.5 * (z / x) / self.camera.tan_half_v
         return np.array([u, v])
 
-    def _render(self):
+    def _render(self, rng: np.random.Generator | None = None):
         if self._frame is None:
             p = self._p
             w, h = self.resolution
@@ -180,7 +187,7 @@ class NaoWorld:
             if self.noise_std > 0:  # in place, the same operations as rgb / 255 + noise, clip, x 255, round
                 noisy = rgb.astype(np.float64)
                 noisy /= 255.0
-                noisy += self._rng.normal(0.0, self.noise_std, size=(h, w, 1))
+                noisy += (self._rng if rng is None else rng).normal(0.0, self.noise_std, size=(h, w, 1))
                 np.clip(noisy, 0.0, 1.0, out=noisy)
                 noisy *= 255.0
                 rgb = np.round(noisy, out=noisy).astype(np.uint8)

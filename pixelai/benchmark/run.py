@@ -53,6 +53,10 @@ class BenchmarkConfig:
     action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
     error to the goal (action_error "goal", ActiveInferenceAgent); 0 (default): off (2 px gained on
     the tuning set, not on the full benchmark: README).
+    noise_streams: how the action's camera noise is drawn: "trial" (default: each trial has its
+    own stream, seeded by the trial seed, level and trial, so its result does not depend on the
+    chunking or on when the other trials stop) or "chunk" (one stream per chunk of trials, as runs
+    recorded before the per-trial streams had).
     model_options: (model, key, value) string options for load_forward_model, e.g.
     (("decoder", "path", "runs/mine/best.pt"),) to benchmark another decoder checkpoint.
     """
@@ -72,6 +76,7 @@ class BenchmarkConfig:
     action_ridge: float = 0.0
     action_trust_window: int | None = None
     action_blur: float = 0.0
+    noise_streams: str = "trial"
     model_options: tuple[tuple[str, str, str], ...] = ()
 
     def __post_init__(self):
@@ -110,6 +115,8 @@ class BenchmarkConfig:
         if self.action_blur and self.action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
                              f"with action_error {self.action_error!r}")
+        if self.noise_streams not in ("trial", "chunk"):
+            raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -137,7 +144,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0}
+ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "noise_streams": "chunk"}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -159,10 +166,14 @@ def _worker_threads(workers: int) -> int:
     return max(1, torch.get_num_threads() // workers)
 
 
-def _noise_seed(cfg: BenchmarkConfig, level: int, chunk: int) -> int:
-    """The world's pixel-noise seed of one action chunk: from the trial seed, level and chunk
-    only, so a chunk's result does not depend on the order chunks run in (workers, resumes)."""
-    return int(np.random.SeedSequence([cfg.trials.seed + 1, level, chunk]).generate_state(1)[0])
+def _noise_seed(cfg: BenchmarkConfig, level: int, chunk: int, rows: np.ndarray):
+    """The pixel-noise seeds of one action chunk, from the trial seed, level and chunk (or
+    trial) only, so a result does not depend on the order chunks run in (workers, resumes):
+    one per trial (noise_streams "trial") or one for the chunk ("chunk")."""
+    if cfg.noise_streams == "chunk":
+        return int(np.random.SeedSequence([cfg.trials.seed + 1, level, chunk]).generate_state(1)[0])
+    return [int(np.random.SeedSequence([cfg.trials.seed + 1, level, int(row)], spawn_key=(1,)).generate_state(1)[0])
+            for row in rows]
 
 
 def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
@@ -180,7 +191,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
                          action_trust_window=cfg.action_trust_window, action_blur=cfg.action_blur,
-                         noise_seed=_noise_seed(cfg, level, chunk))
+                         noise_seed=_noise_seed(cfg, level, chunk, rows))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))

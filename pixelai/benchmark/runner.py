@@ -18,7 +18,7 @@ from ..perception import perceive
 
 
 def _forward_fill(history: np.ndarray) -> np.ndarray:
-    """(T, B) with NaN after a trial stopped -> its last value carried forward."""
+    """(T, B, ...) with NaN after a trial stopped -> its last value carried forward."""
     out = history.copy()
     for t in range(1, len(out)):
         gap = np.isnan(out[t])
@@ -48,23 +48,32 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
 
 def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np.ndarray, params: InferenceParams,
                steps: int, *, early_exit: bool = True, patience: int = 30, min_steps: int = 50, device="cpu",
-               method: str = "gradient", jacobian_tol: float = 0.0, noise_seed: int | None = None,
+               method: str = "gradient", jacobian_tol: float = 0.0, noise_seed=None,
                action_error: str = "prediction", action_ridge: float = 0.0, action_trust_window: int = 0,
                action_blur: float = 0.0, progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
     action_trust_window, action_blur: see ActiveInferenceAgent.
-    noise_seed: restart the world's pixel noise from it first (the result then depends only on
-    the trials and the seed, not on what the world rendered before).
+    noise_seed: an int restarts the world's pixel noise from it first, one stream for the
+    chunk (the result then depends only on the trials and the seed, not on what the world
+    rendered before); a sequence of B seeds gives each trial its own stream, so a trial's frames,
+    and so its path, do not depend on the other trials of the chunk or on when they stop.
     Returns q and mu (B, 4) at the end, steps (B,), failed (B,), visual_error (T, B) (x - g(mu)),
-    joint_error (T, B) = ||q_t - q_goal|| and belief_error (T, B) = ||mu_t - q_goal|| in degrees,
-    action_ridge (T, B) each trial's action ridge after the step (carried forward after a stop).
+    goal_error (T, B) = mean((x - goal)^2) of the observation, joint_error (T, B) =
+    ||q_t - q_goal|| and belief_error (T, B) = ||mu_t - q_goal|| in degrees, q_history (T, B, 4)
+    rad (q after each step) and action_ridge (T, B) each trial's action ridge after the step
+    (all carried forward after a stop).
     """
     from renderers.nao_world import apply_velocity
 
     batch = len(q0)
-    if noise_seed is not None and batch:
+    rngs = [None] * batch
+    if np.ndim(noise_seed) == 1:
+        if len(noise_seed) != batch:
+            raise ValueError(f"Expected {batch} noise seeds, one per trial; got {len(noise_seed)}")
+        rngs = [np.random.default_rng(seed) for seed in noise_seed]
+    elif noise_seed is not None and batch:
         world.reset(q0[0], seed=noise_seed)
     agent = ActiveInferenceAgent(model, params, method=method, jacobian_tol=jacobian_tol, action_error=action_error,
                                  action_ridge=action_ridge, action_trust_window=action_trust_window,
@@ -77,16 +86,21 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     still = np.zeros(batch, dtype=np.int64)
     out_steps = np.full(batch, steps)
     vis = np.full((steps, batch), np.nan)
+    goal_err = np.full((steps, batch), np.nan)
+    q_hist = np.full((steps, batch, q.shape[1]), np.nan)
+    goal_flat = np.asarray(goal_images, dtype=np.float32).reshape(batch, -1)
     jerr = np.full((steps, batch), np.nan)
     berr = np.full((steps, batch), np.nan)
     ridge = np.full((steps, batch), np.nan)
     for t in range(steps):
-        obs = np.stack([world.reset(qi) for qi in q[ids]])
+        obs = np.stack([world.reset(q[i], rng=rngs[i]) for i in ids])
+        goal_err[t, ids] = np.mean((obs.reshape(len(ids), -1) - goal_flat[ids]) ** 2, axis=1)
         out = agent.step(torch.as_tensor(obs, device=device))
         act = out.action.double().cpu().numpy()
         q_new = apply_velocity(q[ids], act, params.dt)
         still[ids] = np.where(np.all(q_new == q[ids], axis=1), still[ids] + 1, 0)
         q[ids] = q_new
+        q_hist[t, ids] = q_new
         mu[ids] = out.mu.double().cpu().numpy()
         vis[t, ids] = out.visual_error.double().cpu().numpy()
         jerr[t, ids] = np.degrees(np.linalg.norm(q[ids] - q_goal[ids], axis=1))
@@ -107,5 +121,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                 break
     failed_all = np.isnan(mu).any(axis=1)
     return {"q": q, "mu": mu, "steps": out_steps, "failed": failed_all, "messages": list(agent.messages),
-            "visual_error": _forward_fill(vis).astype(np.float32), "joint_error": _forward_fill(jerr).astype(np.float32),
+            "visual_error": _forward_fill(vis).astype(np.float32),
+            "goal_error": _forward_fill(goal_err).astype(np.float32),
+            "q_history": _forward_fill(q_hist).astype(np.float32), "joint_error": _forward_fill(jerr).astype(np.float32),
             "belief_error": _forward_fill(berr).astype(np.float32), "action_ridge": _forward_fill(ridge).astype(np.float32)}
