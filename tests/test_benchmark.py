@@ -92,6 +92,12 @@ def test_config_is_validated():
         with pytest.raises(ValueError, match="action_blur >= 0"):
             BenchmarkConfig(action_blur=bad)
     assert BenchmarkConfig().action_blur == 0.0 and BenchmarkConfig(action_blur=2).to_json()["action_blur"] == 2.0
+    with pytest.raises(ValueError, match="noise_streams 'trial' or 'chunk'"):
+        BenchmarkConfig(noise_streams="frame")
+    with pytest.raises(ValueError, match="patience an int >= 1"):
+        BenchmarkConfig(action_patience=0)
+    with pytest.raises(ValueError, match="stall_tol"):
+        BenchmarkConfig(action_stall_window=100, action_stall_tol=2.0)
     with pytest.raises(ValueError, match="model options"):
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
@@ -99,9 +105,11 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    cfg = BenchmarkConfig(action_trust_window=0)  # what runs before the settings existed did
+    cfg = BenchmarkConfig(action_trust_window=0, noise_streams="chunk")  # what runs before the settings had
     old = cfg.to_json()
-    del old["action_ridge"], old["action_trust_window"], old["action_blur"]
+    for key in ("action_ridge", "action_trust_window", "action_blur", "noise_streams", "action_patience",
+                "action_stall_window", "action_stall_tol"):
+        del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
     with pytest.raises(ValueError, match="same configuration"):
@@ -110,6 +118,10 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=10))
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, action_blur=2.0))
+    with pytest.raises(ValueError, match="same configuration"):  # they drew one noise stream per chunk
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="trial"))
+    with pytest.raises(ValueError, match="same configuration"):  # they stopped by the still rule alone
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="chunk", action_stall_window=100))
 
 
 def test_chunks_recorded_before_a_curve_existed_still_merge(tmp_path):
@@ -121,6 +133,67 @@ def test_chunks_recorded_before_a_curve_existed_still_merge(tmp_path):
     np.savez(tmp_path / "chunks" / "m_action_L1_001.npz", **old, action_ridge=np.zeros((5, 3), np.float32))
     merged = load_results(tmp_path, "m", "action", 1)
     assert merged["joint_error"].shape == (5, 4) and merged["q"].shape == (4, 4) and "action_ridge" not in merged
+    for chunk in ("000", "001"):  # the per-step series concatenate along their trial axis
+        np.savez(tmp_path / "chunks" / f"n_action_L1_{chunk}.npz", q=np.zeros((2, 4)),
+                 goal_error=np.ones((5, 2), np.float32), q_history=np.zeros((5, 2, 4), np.float32))
+    merged = load_results(tmp_path, "n", "action", 1)
+    assert merged["goal_error"].shape == (5, 4) and merged["q_history"].shape == (5, 4, 4)
+
+
+def test_a_trials_action_does_not_depend_on_its_chunk(trial_set):
+    """With one noise stream per trial, a trial run alone follows the same path as in a chunk."""
+    from pixelai import load_forward_model
+    from pixelai.benchmark.params import benchmark_params
+    from pixelai.benchmark.runner import run_action
+    from renderers.nao_world import NaoWorld
+
+    model = load_forward_model("decoder").eval()
+    target, starts = trial_set.trials(2)
+    rows = np.arange(3)
+    params = benchmark_params("decoder", "action", 2, "newton")
+    kw = dict(method="newton", action_error="goal", action_trust_window=10)
+    with NaoWorld(noise_std=0.007) as world:
+        def run(sel):
+            return run_action(model, world, trial_set.core_images[target[sel]], trial_set.cores[target[sel]],
+                              starts[sel], params, 40, noise_seed=[100 + int(r) for r in sel], **kw)
+
+        together, alone = run(rows), run(rows[1:2])
+        with pytest.raises(ValueError, match="3 noise seeds"):
+            run_action(model, world, trial_set.core_images[target[rows]], trial_set.cores[target[rows]],
+                       starts[rows], params, 5, noise_seed=[1, 2], **kw)
+    # the same frames' noise; float32 arithmetic on a batch of 3 or 1 differs in the last bits (1e-8
+    # rad at step 6), which the closed loop grows to about 5e-5 rad (0.003 deg) by step 40
+    np.testing.assert_allclose(alone["q_history"][:, 0], together["q_history"][:, 1], atol=2e-4)
+    np.testing.assert_allclose(alone["goal_error"][:, 0], together["goal_error"][:, 1], rtol=1e-3)
+    assert together["q_history"].shape == (40, 3, 4) and np.all(np.isfinite(together["goal_error"]))
+
+
+def test_a_stop_rule_replayed_on_a_recording_stops_where_a_run_with_it_does(trial_set):
+    """experiments/action_stop_rules.py's premise: with a noise stream per trial, replaying a rule on a
+    recording made without it gives the steps (and q) of a run made with it."""
+    from pixelai import load_forward_model
+    from pixelai.benchmark.params import benchmark_params
+    from pixelai.benchmark.runner import run_action
+    from pixelai.benchmark.stopping import replay_stops
+    from renderers.nao_world import NaoWorld
+
+    model = load_forward_model("decoder").eval()
+    target, starts = trial_set.trials(1)
+    sel = np.arange(4)
+    params = benchmark_params("decoder", "action", 1, "newton")
+    with NaoWorld(noise_std=0.007) as world:
+        def run(**rule):
+            return run_action(model, world, trial_set.core_images[target[sel]], trial_set.cores[target[sel]],
+                              starts[sel], params, 150, noise_seed=[7 + int(r) for r in sel], method="newton",
+                              action_error="goal", action_trust_window=10, min_steps=20, **rule)
+
+        recorded, ruled = run(patience=30), run(patience=10, stall_window=15)
+    replayed = replay_stops(recorded["q_history"], starts[sel], recorded["goal_error"], recorded["steps"],
+                            patience=10, stall_window=15, min_steps=20)
+    np.testing.assert_array_equal(replayed, ruled["steps"])
+    assert np.any(ruled["steps"] < recorded["steps"])
+    last = recorded["q_history"][replayed - 1, np.arange(len(sel))]
+    np.testing.assert_allclose(last, ruled["q"], atol=1e-4)
 
 
 def test_model_options_from_the_command_line():
@@ -134,6 +207,10 @@ def test_model_options_from_the_command_line():
     assert cfg.options_for("decoder") == {"path": "runs/mine/best.pt"} and cfg.options_for("silhouette") == {}
     with pytest.raises(SystemExit, match="MODEL:KEY=VALUE"):
         config_from_args(ap.parse_args(["--model-option", "decoder-path"]))
+    cfg = config_from_args(ap.parse_args(["--action-patience", "10", "--action-stall-window", "200",
+                                          "--action-stall-tol", "0.05", "--noise-streams", "chunk"]))
+    assert (cfg.action_patience, cfg.action_stall_window, cfg.action_stall_tol, cfg.noise_streams) == \
+        (10, 200, 0.05, "chunk")
 
 
 # -- a reduced benchmark: resumable results and the regression thresholds -----------------------
@@ -278,3 +355,27 @@ def test_action_failure_landscape_known_answer(monkeypatch):
     for q, expected in (([0.5, 0.0], True), ([0.3, 0.0], False)):
         q = np.array(q)
         assert is_local_minimum(bowl(q), np.array([bowl(p) for p in neighbours(q, 0.1, lower, upper)])) is expected
+
+
+def test_action_stop_rules_known_answer(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from action_stop_rules import rule_figures
+
+    steps = 100
+    q = np.zeros((steps, 2, 4), np.float32)
+    q[:, 0, 0] = np.radians(np.linspace(10, 0, steps))  # trial 0 reaches its goal only at the end
+    q[:, 1, 0] = np.radians(np.r_[np.linspace(10, 1, 50), np.full(50, 1.0)])  # trial 1 there by step 50, then still
+    # trial 0's observed error pauses at 0.5 for 40 steps on its way down; trial 1's stays at 0.1 from step 50
+    err = np.c_[np.r_[np.linspace(1.0, 0.5, 30), np.full(40, 0.5), np.linspace(0.5, 0.01, 30)],
+                np.r_[np.linspace(1.0, 0.1, 50), np.full(50, 0.1)]].astype(np.float32)
+    r = {"q_history": q, "start": np.radians([[10.0, 0, 0, 0]] * 2), "goal_error": err,
+         "steps": np.array([100, 100]), "truth": np.zeros((2, 4)), "failed": np.zeros(2, bool)}
+    ok = np.array([True, True])
+    got = rule_figures(r, ok, 0, patience=30, stall_window=0, stall_tol=0.02)
+    assert (got["trial_steps"], got["steps_median"], got["lost"]) == (180, 90.0, 0)  # 100, and 50 + 30 still
+    got = rule_figures(r, ok, 0, patience=30, stall_window=20, stall_tol=0.02)
+    # trial 0 stops in its pause (step 50, 5 deg off: lost), trial 1 20 steps into its plateau (step 70, 1 deg off)
+    assert (got["trial_steps"], got["lost"], got["gained"], got["success_rate"]) == (120, 1, 0, 0.5)
+    assert got["trial_steps_ratio"] == 0.6

@@ -66,6 +66,18 @@ def test_same_seed_same_noisy_images(in_view_poses):
         assert np.array_equal(a.reset(in_view_poses[1]), c.reset(in_view_poses[1]))
 
 
+def test_a_frame_can_draw_its_noise_from_a_given_stream(in_view_poses):
+    """reset(q, rng=g): the frame's noise comes from g and the world's own stream is left as it was."""
+    with NaoWorld(noise_std=0.007, seed=5) as a, NaoWorld(noise_std=0.007, seed=5) as b, \
+            NaoWorld(noise_std=0.007, seed=6) as c:
+        lent = a.reset(in_view_poses[0], rng=np.random.default_rng(21))
+        assert np.array_equal(lent, c.reset(in_view_poses[0], rng=np.random.default_rng(21)))
+        assert np.array_equal(a.reset(in_view_poses[1]), b.reset(in_view_poses[1]))  # a's stream untouched
+        assert not np.array_equal(lent, a.reset(in_view_poses[0]))
+        with pytest.raises(ValueError, match="seed or rng"):
+            a.reset(in_view_poses[0], seed=1, rng=np.random.default_rng(1))
+
+
 def test_noise_is_the_seeded_gaussian_on_the_clean_frame(in_view_poses):
     """The noise model, pinned to its formula: round(clip(clean / 255 + N(0, std), 0, 1) * 255),
     one draw per pixel shared by the channels, from numpy's default_rng(seed)."""

@@ -48,6 +48,18 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="action with --action-error goal: the std (pixels) of the Gaussian low-pass through "
                          "which the action sees its error to the goal (see ActiveInferenceAgent); 0: off "
                          "(default: %(default)s)")
+    ap.add_argument("--action-patience", type=int, default=30,
+                    help="stop an action trial once its arm has been still this many steps (default: %(default)s)")
+    ap.add_argument("--action-stall-window", type=int, default=0,
+                    help="also stop an action trial once its observed error to the goal has not fallen by "
+                         "--action-stall-tol for this many steps (see pixelai.benchmark.stopping); 0: off "
+                         "(default: %(default)s)")
+    ap.add_argument("--action-stall-tol", type=float, default=0.02,
+                    help="the relative fall of the goal error that counts for --action-stall-window "
+                         "(default: %(default)s)")
+    ap.add_argument("--noise-streams", choices=("trial", "chunk"), default="trial",
+                    help="the action's camera noise: a stream per trial (default) or per chunk (as runs recorded "
+                         "before per-trial streams)")
     ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")
@@ -90,6 +102,8 @@ def config_from_args(args):
                            chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol,
                            action_error=args.action_error, action_ridge=args.action_ridge,
                            action_trust_window=args.action_trust_window, action_blur=args.action_blur,
+                           action_patience=args.action_patience, action_stall_window=args.action_stall_window,
+                           action_stall_tol=args.action_stall_tol, noise_streams=args.noise_streams,
                            model_options=tuple(options))
 
 

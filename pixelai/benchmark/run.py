@@ -30,6 +30,7 @@ from ..registry import load_forward_model
 from .metrics import summarise_action, summarise_perception
 from .params import benchmark_params
 from .runner import run_action, run_perception
+from .stopping import ActionStop
 from .trials import TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
@@ -53,6 +54,9 @@ class BenchmarkConfig:
     action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
     error to the goal (action_error "goal", ActiveInferenceAgent); 0 (default): off (2 px gained on
     the tuning set, not on the full benchmark: README).
+    action_patience, action_stall_window, action_stall_tol: when an action trial stops early
+    (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
+    its observed error to the goal not falling by action_stall_tol for that many steps.
     noise_streams: how the action's camera noise is drawn: "trial" (default: each trial has its
     own stream, seeded by the trial seed, level and trial, so its result does not depend on the
     chunking or on when the other trials stop) or "chunk" (one stream per chunk of trials, as runs
@@ -76,6 +80,9 @@ class BenchmarkConfig:
     action_ridge: float = 0.0
     action_trust_window: int | None = None
     action_blur: float = 0.0
+    action_patience: int = 30
+    action_stall_window: int = 0
+    action_stall_tol: float = 0.02
     noise_streams: str = "trial"
     model_options: tuple[tuple[str, str, str], ...] = ()
 
@@ -115,6 +122,8 @@ class BenchmarkConfig:
         if self.action_blur and self.action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
                              f"with action_error {self.action_error!r}")
+        ActionStop(0, patience=self.action_patience, stall_window=self.action_stall_window,
+                   stall_tol=self.action_stall_tol)  # validates them
         if self.noise_streams not in ("trial", "chunk"):
             raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
@@ -144,7 +153,8 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "noise_streams": "chunk"}
+ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "noise_streams": "chunk",
+                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -191,7 +201,8 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
                          action_trust_window=cfg.action_trust_window, action_blur=cfg.action_blur,
-                         noise_seed=_noise_seed(cfg, level, chunk, rows))
+                         patience=cfg.action_patience, stall_window=cfg.action_stall_window,
+                         stall_tol=cfg.action_stall_tol, noise_seed=_noise_seed(cfg, level, chunk, rows))
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))
@@ -317,7 +328,7 @@ def load_results(out: Path, name: str, task: str, level: int) -> dict | None:
     for key in [k for k in parts[0] if all(k in p for p in parts)]:  # chunks recorded before a curve existed lack it
         if parts[0][key].ndim == 0:
             merged[key] = [p[key] for p in parts]
-        elif key in ("visual_error", "joint_error", "belief_error", "action_ridge"):
+        elif key in ("visual_error", "goal_error", "joint_error", "belief_error", "action_ridge", "q_history"):
             merged[key] = np.concatenate([p[key] for p in parts], axis=1)
         else:
             merged[key] = np.concatenate([p[key] for p in parts], axis=0)

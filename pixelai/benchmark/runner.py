@@ -3,8 +3,9 @@
 Perception: the arm is at the core (the observation is the core's image), the belief starts at
 the test pose; up to `steps` Euler steps, with the engine's per-trial early exit.
 Action: the goal image is the view at the core; arm and belief start at the test pose; the
-world executes the agent's commands (clip, minimum command and limits); a trial stops early once
-its arm has not moved for `patience` steps (every command below the minimum) after `min_steps`.
+world executes the agent's commands (clip, minimum command and limits); a trial stops early by
+the rules of `stopping.ActionStop` (its arm still for `patience` steps, or with `stall_window`
+its observed error to the goal no longer falling), after `min_steps`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import torch
 from ..agent import ActiveInferenceAgent
 from ..inference_params import InferenceParams
 from ..perception import perceive
+from .stopping import ActionStop
 
 
 def _forward_fill(history: np.ndarray) -> np.ndarray:
@@ -47,14 +49,16 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
 
 
 def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np.ndarray, params: InferenceParams,
-               steps: int, *, early_exit: bool = True, patience: int = 30, min_steps: int = 50, device="cpu",
+               steps: int, *, early_exit: bool = True, patience: int = 30, stall_window: int = 0,
+               stall_tol: float = 0.02, min_steps: int = 50, device="cpu",
                method: str = "gradient", jacobian_tol: float = 0.0, noise_seed=None,
                action_error: str = "prediction", action_ridge: float = 0.0, action_trust_window: int = 0,
                action_blur: float = 0.0, progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
-    action_trust_window, action_blur: see ActiveInferenceAgent.
+    action_trust_window, action_blur: see ActiveInferenceAgent; patience, stall_window, stall_tol,
+    min_steps: see stopping.ActionStop (with early_exit).
     noise_seed: an int restarts the world's pixel noise from it first, one stream for the
     chunk (the result then depends only on the trials and the seed, not on what the world
     rendered before); a sequence of B seeds gives each trial its own stream, so a trial's frames,
@@ -83,7 +87,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     q = np.asarray(q0, dtype=np.float64).copy()
     mu = q.copy()
     ids = np.arange(batch)
-    still = np.zeros(batch, dtype=np.int64)
+    stop = ActionStop(batch, patience=patience, stall_window=stall_window, stall_tol=stall_tol, min_steps=min_steps)
     out_steps = np.full(batch, steps)
     vis = np.full((steps, batch), np.nan)
     goal_err = np.full((steps, batch), np.nan)
@@ -98,7 +102,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
         out = agent.step(torch.as_tensor(obs, device=device))
         act = out.action.double().cpu().numpy()
         q_new = apply_velocity(q[ids], act, params.dt)
-        still[ids] = np.where(np.all(q_new == q[ids], axis=1), still[ids] + 1, 0)
+        moved = np.any(q_new != q[ids], axis=1)
         q[ids] = q_new
         q_hist[t, ids] = q_new
         mu[ids] = out.mu.double().cpu().numpy()
@@ -107,7 +111,7 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
         berr[t, ids] = np.degrees(np.linalg.norm(mu[ids] - q_goal[ids], axis=1))
         ridge[t, ids] = agent.action_ridges.double().cpu().numpy()
         failed = out.failed.cpu().numpy()
-        done = failed | ((still[ids] >= patience) & (t + 1 >= min_steps) if early_exit else failed)
+        done = failed | stop.update(t, ids, moved, goal_err[t, ids]) if early_exit else failed
         if progress is not None:
             progress.update(int(done.sum()) if t + 1 < steps else len(ids))
         if done.any():
