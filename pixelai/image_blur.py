@@ -1,4 +1,4 @@
-"""A Gaussian low-pass filter for images and image Jacobians (the action's coarse error, an extension).
+"""A Gaussian low-pass filter for images and image Jacobians (the coarse errors of perception and action, extensions).
 
 The filter B is a separable convolution with a sampled, normalised Gaussian and zero padding,
 so it is linear and symmetric (B^T = B): descending the blurred error mean((B e)^2) with the

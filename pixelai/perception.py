@@ -27,6 +27,7 @@ import torch
 from .constants import JOINT_LIMITS
 from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, jacobian_forward, laplace_newton_step,
                           mean_squared, perception_term, predict_with_graph, prediction_error, to_normalized)
+from .image_blur import GaussianBlur
 from .inference_params import GRADIENT_SPACES, InferenceParams
 
 LIMIT_SLACK = 1e-6
@@ -172,7 +173,7 @@ METHODS = ("gradient", "newton")
 def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: int, *,
              history: bool = False, early_exit: bool = False, tol: float = 1e-4, patience: int = 20,
              gradient_space: str | None = None, clamp_to_limits: bool = True,
-             method: str = "gradient") -> PerceptionResult:
+             method: str = "gradient", error_blur: float = 0.0) -> PerceptionResult:
     """Batched perceptual inference: `steps` Euler steps of mu_dot = K dg/dmu^T e_v / Sigma_v.
 
     model: a ForwardModel (any module with joint_names mapping (B, n) rad to (B, C, H, W)).
@@ -184,6 +185,13 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     method: "gradient" (the paper: mu += dt K dg^T e_v / Sigma_v) or "newton" (an extension:
         the Laplace-Newton step of free_energy.laplace_newton_step, J from forward-mode AD; the
         same fixed points, in tens of steps instead of thousands; dt, K and Sigma_v unused).
+    error_blur: the std (pixels) of a Gaussian low-pass B (image_blur.GaussianBlur) through which
+        the belief sees its prediction error (an extension; 0, the paper: off): the update descends
+        (x - g)^T B^2 (x - g) / (2 Sigma_v), a likelihood whose precision B^2 / Sigma_v trusts the
+        coarse image more than its finest detail, where a learned decoder errs most (its edges);
+        the term is dg/dmu^T B (B e_v) / Sigma_v, the Newton step uses B J and B e_v. A model
+        that matches the image at some mu has the same fixed point there. The logged error and
+        the Sigma_v threshold stay those of e_v itself.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch the trial is marked
     failed (mu NaN) and the others go on.
     """
@@ -196,6 +204,10 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
         raise ValueError(f"Expected tol > 0 (rad) and patience an int >= 1; got {tol!r}, {patience!r}")
     if method not in METHODS:
         raise ValueError(f"Expected method in {METHODS}; got {method!r}")
+    if isinstance(error_blur, bool) or not isinstance(error_blur, (int, float)) \
+            or not (math.isfinite(error_blur) and error_blur >= 0):
+        raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
+    blur = GaussianBlur(error_blur) if error_blur > 0 else None
     mu0 = check_beliefs(model, mu0, clamp_to_limits=clamp_to_limits)
     x_all = check_images(model, images, mu0)
     scale = gradient_scale(model, params.gradient_space if gradient_space is None else gradient_space, mu0)
@@ -238,15 +250,20 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 adapted_at[ids[now_adapted & ~adapted]] = t
                 adapted = now_adapted
             if method == "newton":
-                candidate = mu + laplace_newton_step(jac, e_v, damping=lm)
+                if blur is None:
+                    candidate = mu + laplace_newton_step(jac, e_v, damping=lm)
+                else:
+                    candidate = mu + laplace_newton_step(blur.jacobian(jac, x.shape[1:]), blur(e_v), damping=lm)
                 if bounds is not None:
                     candidate = torch.maximum(torch.minimum(candidate, bounds[1]), bounds[0])
                 with torch.no_grad():
-                    better = mean_squared(prediction_error(x, model(candidate))) < error
+                    e_new = prediction_error(x, model(candidate))
+                    better = (mean_squared(e_new) < error if blur is None
+                              else mean_squared(blur(e_new)) < mean_squared(blur(e_v)))
                 new_mu = torch.where(better[:, None], candidate, mu)
                 lm = torch.where(better, lm / 3, lm * 10).clamp(1e-6, 1e6)
             else:
-                term = perception_term(g, leaf, e_v, sigma)
+                term = perception_term(g, leaf, e_v if blur is None else blur(blur(e_v)), sigma)
                 if scale is not None:
                     term = to_normalized(term, scale)
                 new_mu = euler_step(mu, belief_derivative(term, None, params.k), params.dt)

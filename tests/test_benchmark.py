@@ -96,6 +96,10 @@ def test_config_is_validated():
         BenchmarkConfig(noise_streams="frame")
     with pytest.raises(ValueError, match="patience an int >= 1"):
         BenchmarkConfig(action_patience=0)
+    for bad in (-1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="perception_blur >= 0"):
+            BenchmarkConfig(perception_blur=bad)
+    assert BenchmarkConfig(perception_blur=2).to_json()["perception_blur"] == 2.0
     with pytest.raises(ValueError, match="stall_tol"):
         BenchmarkConfig(action_stall_window=100, action_stall_tol=2.0)
     with pytest.raises(ValueError, match="model options"):
@@ -108,7 +112,7 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     cfg = BenchmarkConfig(action_trust_window=0, noise_streams="chunk")  # what runs before the settings had
     old = cfg.to_json()
     for key in ("action_ridge", "action_trust_window", "action_blur", "noise_streams", "action_patience",
-                "action_stall_window", "action_stall_tol"):
+                "action_stall_window", "action_stall_tol", "perception_blur"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
@@ -208,9 +212,10 @@ def test_model_options_from_the_command_line():
     with pytest.raises(SystemExit, match="MODEL:KEY=VALUE"):
         config_from_args(ap.parse_args(["--model-option", "decoder-path"]))
     cfg = config_from_args(ap.parse_args(["--action-patience", "10", "--action-stall-window", "200",
-                                          "--action-stall-tol", "0.05", "--noise-streams", "chunk"]))
-    assert (cfg.action_patience, cfg.action_stall_window, cfg.action_stall_tol, cfg.noise_streams) == \
-        (10, 200, 0.05, "chunk")
+                                          "--action-stall-tol", "0.05", "--noise-streams", "chunk",
+                                          "--perception-blur", "1.5"]))
+    assert (cfg.action_patience, cfg.action_stall_window, cfg.action_stall_tol, cfg.noise_streams,
+            cfg.perception_blur) == (10, 200, 0.05, "chunk", 1.5)
 
 
 # -- a reduced benchmark: resumable results and the regression thresholds -----------------------

@@ -340,3 +340,48 @@ def test_jacobian_falls_back_to_central_differences():
     ref = torch.autograd.functional.jacobian(lambda m: model(m[None]).flatten(), mu[0])
     torch.testing.assert_close(g, model(mu).flatten(1))
     torch.testing.assert_close(jac[0], ref, rtol=1e-6, atol=1e-9)
+
+
+# -- the blurred prediction error (error_blur, an extension) -------------------------------------
+def blur_matrix(blur, shape):
+    """The filter as a dense (P, P) matrix, one unit image at a time."""
+    p = math.prod(shape)
+    return blur(torch.eye(p, dtype=torch.float64).reshape(p, *shape)).reshape(p, p).T
+
+
+@pytest.mark.parametrize("method", ["gradient", "newton"])
+def test_blurred_error_descends_the_blurred_free_energy_to_its_minimum(method):
+    from pixelai.image_blur import GaussianBlur
+
+    model = LinearModel()
+    x = (observation(model, [[0.2, -0.1]]) + 0.02 * torch.linspace(-1, 1, 12).reshape(1, 1, 3, 4) ** 2).clamp(0, 1)
+    mu0 = torch.tensor([[-0.1, 0.2]], dtype=torch.float64)
+    B = blur_matrix(GaussianBlur(1.0), (3, 4))
+    A, r = B @ model.A, B @ (x.flatten() - model.b)
+    mu_blur = torch.linalg.solve(A.T @ A, A.T @ r)[None]  # argmin |B (x - A mu - b)|^2
+    assert (mu_blur - fixed_point(model, x)).abs().max() > 1e-3  # the blur moves this minimum
+    steps = 3000 if method == "gradient" else 60
+    res = perceive(model, x, mu0, params(), steps, clamp_to_limits=False, method=method, error_blur=1.0)
+    torch.testing.assert_close(res.mu, mu_blur, rtol=0, atol=1e-8)
+    exact = observation(model, [[0.2, -0.1]])  # an image the model makes exactly: the same fixed point
+    res = perceive(model, exact, mu0, params(), steps, clamp_to_limits=False, method=method, error_blur=1.0)
+    torch.testing.assert_close(res.mu, torch.tensor([[0.2, -0.1]], dtype=torch.float64), rtol=0, atol=1e-8)
+
+
+def test_blurred_error_first_gradient_step_is_the_closed_form():
+    from pixelai.image_blur import GaussianBlur
+
+    model = LinearModel()
+    x = observation(model, [[0.2, -0.1]])
+    mu0 = torch.zeros(1, 2, dtype=torch.float64)
+    p = params()
+    B = blur_matrix(GaussianBlur(0.7), (3, 4))
+    e = (x - model(mu0)).flatten()
+    expected = p.dt * p.k * model.A.T @ B @ B @ e / p.sigma_v  # dt K dg/dmu^T B (B e_v) / Sigma_v
+    step = perceive(model, x, mu0, p, 1, clamp_to_limits=False, error_blur=0.7).mu - mu0
+    torch.testing.assert_close(step[0], expected, rtol=1e-10, atol=1e-12)
+    res = perceive(model, x, mu0, p, 3, history=True, error_blur=0.7)  # the logged error stays that of e_v
+    torch.testing.assert_close(res.error_history[0, 0], e.pow(2).mean())
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="error_blur >= 0"):
+            perceive(model, x, mu0, p, 1, error_blur=bad)

@@ -48,6 +48,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="action with --action-error goal: the std (pixels) of the Gaussian low-pass through "
                          "which the action sees its error to the goal (see ActiveInferenceAgent); 0: off "
                          "(default: %(default)s)")
+    ap.add_argument("--perception-blur", type=float, default=0.0,
+                    help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
+                         "error (see pixelai.perceive's error_blur); 0: off (default: %(default)s)")
     ap.add_argument("--action-patience", type=int, default=30,
                     help="stop an action trial once its arm has been still this many steps (default: %(default)s)")
     ap.add_argument("--action-stall-window", type=int, default=0,
@@ -102,8 +105,9 @@ def config_from_args(args):
                            chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol,
                            action_error=args.action_error, action_ridge=args.action_ridge,
                            action_trust_window=args.action_trust_window, action_blur=args.action_blur,
-                           action_patience=args.action_patience, action_stall_window=args.action_stall_window,
-                           action_stall_tol=args.action_stall_tol, noise_streams=args.noise_streams,
+                           perception_blur=args.perception_blur, action_patience=args.action_patience,
+                           action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
+                           noise_streams=args.noise_streams,
                            model_options=tuple(options))
 
 

@@ -87,13 +87,17 @@ def _plots(out: Path, cfg: BenchmarkConfig, trials) -> None:
     for task in cfg.tasks:
         keys = ["visual_error", "joint_error"]
         titles = ["visual prediction error (MSE)", "L2 norm of joint error (deg)"]
-        fig, axes = plt.subplots(len(cfg.models), 2, figsize=(11, 3.6 * len(cfg.models)), squeeze=False)
+        if task == "action":  # what the action descends (chunks recorded before it lack it: an empty panel)
+            keys.insert(1, "goal_error")
+            titles.insert(1, "observed error to the goal (MSE)")
+        fig, axes = plt.subplots(len(cfg.models), len(keys), figsize=(5.5 * len(keys), 3.6 * len(cfg.models)),
+                                 squeeze=False)
         for row, name in enumerate(cfg.models):
             for col, (key, title) in enumerate(zip(keys, titles)):
                 ax = axes[row, col]
                 for level in cfg.levels:
                     r = load_results(out, name, task, level)
-                    if r is None:
+                    if r is None or key not in r:
                         continue
                     st = curve_stats(r[key])
                     if not st["mean"]:
@@ -106,7 +110,8 @@ def _plots(out: Path, cfg: BenchmarkConfig, trials) -> None:
                 ax.set_xlabel("step")
                 ax.set_title(f"{name}, {task}: {title}", fontsize=10)
                 ax.grid(alpha=0.3)
-                ax.legend(fontsize=8)
+                if ax.lines:
+                    ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(plots / f"{task}_curves.png", dpi=100)
         plt.close(fig)

@@ -54,6 +54,8 @@ class BenchmarkConfig:
     action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
     error to the goal (action_error "goal", ActiveInferenceAgent); 0 (default): off (2 px gained on
     the tuning set, not on the full benchmark: README).
+    perception_blur: the std (pixels) of the Gaussian low-pass through which perception sees its
+    prediction error (pixelai.perceive's error_blur); 0 (default): off.
     action_patience, action_stall_window, action_stall_tol: when an action trial stops early
     (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
     its observed error to the goal not falling by action_stall_tol for that many steps.
@@ -80,6 +82,7 @@ class BenchmarkConfig:
     action_ridge: float = 0.0
     action_trust_window: int | None = None
     action_blur: float = 0.0
+    perception_blur: float = 0.0
     action_patience: int = 30
     action_stall_window: int = 0
     action_stall_tol: float = 0.02
@@ -126,6 +129,10 @@ class BenchmarkConfig:
                    stall_tol=self.action_stall_tol)  # validates them
         if self.noise_streams not in ("trial", "chunk"):
             raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
+        if isinstance(self.perception_blur, bool) or not isinstance(self.perception_blur, (int, float)) \
+                or not (math.isfinite(self.perception_blur) and self.perception_blur >= 0):
+            raise ValueError(f"Expected perception_blur >= 0 (pixels); got {self.perception_blur!r}")
+        object.__setattr__(self, "perception_blur", float(self.perception_blur))
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -154,7 +161,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
 
 
 ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "noise_streams": "chunk",
-                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02}
+                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": 0.0}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -195,7 +202,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     t0 = time.perf_counter()
     if task == "perception":
         res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
-                             method=cfg.method, device=cfg.device)
+                             method=cfg.method, error_blur=cfg.perception_blur, device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,

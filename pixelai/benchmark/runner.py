@@ -29,17 +29,20 @@ def _forward_fill(history: np.ndarray) -> np.ndarray:
 
 
 def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarray, params: InferenceParams,
-                   steps: int, *, early_exit: bool = True, method: str = "gradient", device="cpu") -> dict:
+                   steps: int, *, early_exit: bool = True, method: str = "gradient", error_blur: float = 0.0,
+                   device="cpu") -> dict:
     """images (B, 1, 56, 80), mu0 and q_true (B, 4) rad -> per-trial results and curves.
 
-    method: the perception update, "gradient" (the paper) or "newton" (see pixelai.perceive).
+    method: the perception update, "gradient" (the paper) or "newton"; error_blur: the std
+    (pixels) of the low-pass on the prediction error (see pixelai.perceive; 0: off).
 
     Returns mu (B, 4), steps (B,), converged, failed (B,), visual_error (T, B) and
     joint_error (T, B) = ||mu_t - q_true||_2 in degrees (both carried forward after an exit).
     """
     x = torch.as_tensor(images, dtype=torch.float32, device=device)
     m0 = torch.as_tensor(mu0, dtype=torch.float32, device=device)
-    res = perceive(model, x, m0, params, steps, history=True, early_exit=early_exit, method=method)
+    res = perceive(model, x, m0, params, steps, history=True, early_exit=early_exit, method=method,
+                   error_blur=error_blur)
     mu_hist = res.mu_history.double().cpu().numpy()
     joint_err = np.degrees(np.linalg.norm(mu_hist - q_true[None], axis=2))
     return {"mu": res.mu.double().cpu().numpy(), "steps": res.steps_run.cpu().numpy(),
