@@ -58,6 +58,8 @@ def main(argv=None):
                     help="action ridge adaptation windows to try (steps; newton with --action-error goal; 0: off)")
     ap.add_argument("--action-blur", nargs="+", type=float, default=[0.0],
                     help="blur stds of the action's goal error to try (pixels; with --action-error goal; 0: off)")
+    ap.add_argument("--perception-blur", nargs="+", type=float, default=[0.0],
+                    help="blur stds of perception's prediction error to try (pixels; 0: off)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tuning.json"))
     args = ap.parse_args(argv)
@@ -78,11 +80,13 @@ def main(argv=None):
 
         world = NaoWorld(noise_std=ts.config.noise_std, seed=args.seed + 1)
     grid = itertools.product(args.method, args.sigma_v, args.beta, args.damping, args.k, args.action_ridge,
-                             args.action_trust_window, args.action_blur)
-    for method, sigma_v, beta, damping, k, ridge, window, blur in grid:
+                             args.action_trust_window, args.action_blur, args.perception_blur)
+    for method, sigma_v, beta, damping, k, ridge, window, blur, perception_blur in grid:
         if (ridge or window) and (method != "newton" or args.task != "action"):
             continue
         if ((window or blur) and args.action_error != "goal") or (blur and args.task != "action"):
+            continue
+        if perception_blur and args.task != "perception":
             continue
         change = {"sigma_v": sigma_v}
         if k is not None:
@@ -94,7 +98,8 @@ def main(argv=None):
         params = replace(base[method], **change)
         t0 = time.perf_counter()
         if args.task == "perception":
-            r = run_perception(model, images, starts, truth, params, args.steps or 1500, method=method)
+            r = run_perception(model, images, starts, truth, params, args.steps or 1500, method=method,
+                               error_blur=perception_blur)
             s = summarise_perception(r["mu"], truth, r["steps"], r["failed"])
             score = f"MAE {s['mean_mae_deg']:.3f} deg, within 1 deg {s['within_1deg']:.0%}"
         else:
@@ -105,9 +110,11 @@ def main(argv=None):
             s = summarise_action(r["q"], r["mu"], truth, r["steps"], r["failed"])
             score = f"goal error {s['mean_goal_error_deg']:.3f} deg, success {s['success_rate']:.0%}"
         seconds = time.perf_counter() - t0
-        print(f"method={method} {change} action_ridge={ridge} action_trust_window={window} action_blur={blur}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s", flush=True)
+        print(f"method={method} {change} action_ridge={ridge} action_trust_window={window} action_blur={blur} "
+              f"perception_blur={perception_blur}: {score}, median steps {s['steps_median']:.0f}, {seconds:.0f} s",
+              flush=True)
         rows.append({"method": method, "action_ridge": ridge, "action_trust_window": window, "action_blur": blur,
-                     "params": asdict(params), "summary": s, "seconds": seconds})
+                     "perception_blur": perception_blur, "params": asdict(params), "summary": s, "seconds": seconds})
     if world is not None:
         world.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)
