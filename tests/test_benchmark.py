@@ -96,10 +96,18 @@ def test_config_is_validated():
         BenchmarkConfig(noise_streams="frame")
     with pytest.raises(ValueError, match="patience an int >= 1"):
         BenchmarkConfig(action_patience=0)
-    for bad in (-1.0, float("inf"), True):
+    for bad in (-1.0, float("inf"), True, (("decoder", -2.0),)):
         with pytest.raises(ValueError, match="perception_blur >= 0"):
             BenchmarkConfig(perception_blur=bad)
-    assert BenchmarkConfig(perception_blur=2).to_json()["perception_blur"] == 2.0
+    with pytest.raises(ValueError, match="pairs"):
+        BenchmarkConfig(perception_blur=(("decodr", 2.0),))
+    # the default, recorded resolved: 2 px for the decoder, off for the others
+    assert BenchmarkConfig().perception_blur == (("decoder", 2.0),)
+    assert BenchmarkConfig(models=("silhouette",)).to_json()["perception_blur"] == []
+    assert BenchmarkConfig(perception_blur=1.5).perception_blur == (("decoder", 1.5), ("silhouette", 1.5))
+    cfg = BenchmarkConfig(perception_blur=(("silhouette", 3), ("decoder", 0)))
+    assert cfg.perception_blur == (("silhouette", 3.0),) and cfg.perception_blur_for("decoder") == 0.0
+    assert cfg.perception_blur_for("silhouette") == 3.0 and BenchmarkConfig(perception_blur=0).perception_blur == ()
     with pytest.raises(ValueError, match="stall_tol"):
         BenchmarkConfig(action_stall_window=100, action_stall_tol=2.0)
     with pytest.raises(ValueError, match="model options"):
@@ -109,7 +117,7 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    cfg = BenchmarkConfig(action_trust_window=0, noise_streams="chunk")  # what runs before the settings had
+    cfg = BenchmarkConfig(action_trust_window=0, noise_streams="chunk", perception_blur=0)  # what runs before had
     old = cfg.to_json()
     for key in ("action_ridge", "action_trust_window", "action_blur", "noise_streams", "action_patience",
                 "action_stall_window", "action_stall_tol", "perception_blur"):
@@ -124,8 +132,11 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, action_blur=2.0))
     with pytest.raises(ValueError, match="same configuration"):  # they drew one noise stream per chunk
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="trial"))
+    with pytest.raises(ValueError, match="same configuration"):  # their perception had no blur
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="chunk"))
     with pytest.raises(ValueError, match="same configuration"):  # they stopped by the still rule alone
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="chunk", action_stall_window=100))
+        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="chunk", perception_blur=0,
+                                                action_stall_window=100))
 
 
 def test_chunks_recorded_before_a_curve_existed_still_merge(tmp_path):
@@ -215,7 +226,13 @@ def test_model_options_from_the_command_line():
                                           "--action-stall-tol", "0.05", "--noise-streams", "chunk",
                                           "--perception-blur", "1.5"]))
     assert (cfg.action_patience, cfg.action_stall_window, cfg.action_stall_tol, cfg.noise_streams,
-            cfg.perception_blur) == (10, 200, 0.05, "chunk", 1.5)
+            cfg.perception_blur) == (10, 200, 0.05, "chunk", (("decoder", 1.5), ("silhouette", 1.5)))
+    cfg = config_from_args(ap.parse_args(["--perception-blur", "silhouette=1", "decoder=0"]))
+    assert cfg.perception_blur == (("silhouette", 1.0),)
+    assert config_from_args(ap.parse_args([])).perception_blur == (("decoder", 2.0),)
+    for bad in (["2", "decoder=1"], ["decoder=x"], ["two"]):
+        with pytest.raises(SystemExit, match="PIXELS"):
+            config_from_args(ap.parse_args(["--perception-blur", *bad]))
 
 
 # -- a reduced benchmark: resumable results and the regression thresholds -----------------------
@@ -293,14 +310,15 @@ def test_workers_take_the_longest_chunks_first():
 
 
 # Measured on this reduced run with the shipped decoder (stage 5, test MSE 0.000836), 2-core CPU,
-# one thread: decoder perception mean MAE 0.86 / 0.86 deg (L1 / L2), action success 6/6 and 6/6
-# with the default trust window (without it 6/6 and 5/6; with the paper's action error x - g(mu):
-# 6/6 and 2/6; 250 steps are short for level 2); silhouette perception 0.83 / 0.83 deg, action
-# success 6/6 and 4/6 with or without the window (paper's: 6/6 and 2/6). The full run (50 x 10
-# trials, README) measured mean MAE 1.30 / 1.59 (decoder) and 0.94 / 1.80 (silhouette), action
-# success 90.2 / 85.4 % (decoder) and 97.8 / 95.0 % (silhouette): the
-# thresholds add a margin (one trial for the action) to the reduced run's values and stay below
-# the full run's means.
+# one thread, each action trial with its own noise stream and the decoder's perception blur of
+# 2 px: decoder perception mean MAE 0.92 / 0.92 deg (L1 / L2;
+# 0.86 / 0.86 without the blur), action success 6/6 and 6/6 with the default trust window (with one
+# noise stream per chunk the same; without the window 6/6 and 5/6; with the paper's action error
+# x - g(mu): 6/6 and 2/6; 250 steps are short for level 2); silhouette perception 0.83 / 0.83 deg,
+# action success 6/6 and 4/6 (paper's: 6/6 and 2/6). The full run (50 x 10 trials, README,
+# results/s11_full and results/s11_perception_blur2) measured mean MAE 1.26 / 1.54 (decoder) and
+# 0.94 / 1.87 (silhouette), action success 89.2 / 85.4 % (decoder) and 97.8 / 94.6 %
+# (silhouette): the thresholds add a margin (one trial for the action) to the reduced run's values.
 PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.1, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
 ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.65, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.5}
 

@@ -48,9 +48,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="action with --action-error goal: the std (pixels) of the Gaussian low-pass through "
                          "which the action sees its error to the goal (see ActiveInferenceAgent); 0: off "
                          "(default: %(default)s)")
-    ap.add_argument("--perception-blur", type=float, default=0.0,
+    ap.add_argument("--perception-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
-                         "error (see pixelai.perceive's error_blur); 0: off (default: %(default)s)")
+                         "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "
+                         "pairs (0: off; default: decoder=2, the others off)")
     ap.add_argument("--action-patience", type=int, default=30,
                     help="stop an action trial once its arm has been still this many steps (default: %(default)s)")
     ap.add_argument("--action-stall-window", type=int, default=0,
@@ -93,6 +94,18 @@ def config_from_args(args):
             raise SystemExit(f"Expected --model-option MODEL:KEY=VALUE with MODEL among {args.models}; got {text!r}")
         options.append((model, key, value))
 
+    blur = args.perception_blur
+    if blur is not None:
+        try:
+            if len(blur) == 1 and "=" not in blur[0]:
+                blur = float(blur[0])
+            elif all("=" in text for text in blur):
+                blur = tuple((m, float(v)) for m, v in (text.split("=", 1) for text in blur))
+            else:
+                raise ValueError
+        except ValueError:
+            raise SystemExit(f"Expected --perception-blur PIXELS or MODEL=PIXELS pairs; got {blur}") from None
+
     def pick(value, key, full):
         return value if value is not None else (QUICK[key] if args.quick else full)
 
@@ -105,7 +118,7 @@ def config_from_args(args):
                            chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol,
                            action_error=args.action_error, action_ridge=args.action_ridge,
                            action_trust_window=args.action_trust_window, action_blur=args.action_blur,
-                           perception_blur=args.perception_blur, action_patience=args.action_patience,
+                           perception_blur=blur, action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
                            noise_streams=args.noise_streams,
                            model_options=tuple(options))

@@ -35,6 +35,7 @@ from .trials import TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
+DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0}  # pixels, per model; the tuning set and the full benchmark (README)
 
 
 @dataclass(frozen=True)
@@ -54,8 +55,10 @@ class BenchmarkConfig:
     action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
     error to the goal (action_error "goal", ActiveInferenceAgent); 0 (default): off (2 px gained on
     the tuning set, not on the full benchmark: README).
-    perception_blur: the std (pixels) of the Gaussian low-pass through which perception sees its
-    prediction error (pixelai.perceive's error_blur); 0 (default): off.
+    perception_blur: the std (pixels) of the Gaussian low-pass through which each model's
+    perception sees its prediction error (pixelai.perceive's error_blur): a float for every model,
+    or (model, pixels) pairs; None (default): DEFAULT_PERCEPTION_BLUR, 2 px for the decoder and
+    off for the others. Recorded resolved, as the pairs of the run's models with a blur.
     action_patience, action_stall_window, action_stall_tol: when an action trial stops early
     (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
     its observed error to the goal not falling by action_stall_tol for that many steps.
@@ -82,7 +85,7 @@ class BenchmarkConfig:
     action_ridge: float = 0.0
     action_trust_window: int | None = None
     action_blur: float = 0.0
-    perception_blur: float = 0.0
+    perception_blur: float | tuple[tuple[str, float], ...] | None = None
     action_patience: int = 30
     action_stall_window: int = 0
     action_stall_tol: float = 0.02
@@ -129,16 +132,35 @@ class BenchmarkConfig:
                    stall_tol=self.action_stall_tol)  # validates them
         if self.noise_streams not in ("trial", "chunk"):
             raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
-        if isinstance(self.perception_blur, bool) or not isinstance(self.perception_blur, (int, float)) \
-                or not (math.isfinite(self.perception_blur) and self.perception_blur >= 0):
-            raise ValueError(f"Expected perception_blur >= 0 (pixels); got {self.perception_blur!r}")
-        object.__setattr__(self, "perception_blur", float(self.perception_blur))
+        object.__setattr__(self, "perception_blur", self._resolve_perception_blur())
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
         for option in self.model_options:
             if len(option) != 3 or option[0] not in self.models:
                 raise ValueError(f"Expected model options (model, key, value) for models {self.models}; got {option}")
+
+    def _resolve_perception_blur(self) -> tuple[tuple[str, float], ...]:
+        blur = self.perception_blur
+        if blur is None:
+            pairs = [(m, DEFAULT_PERCEPTION_BLUR[m]) for m in self.models if m in DEFAULT_PERCEPTION_BLUR]
+        elif isinstance(blur, (int, float)) and not isinstance(blur, bool):
+            pairs = [(m, blur) for m in self.models]
+        elif isinstance(blur, bool) or not isinstance(blur, (tuple, list)):
+            raise ValueError(f"Expected perception_blur >= 0 (pixels) or (model, pixels) pairs; got {blur!r}")
+        else:
+            pairs = [tuple(pair) for pair in blur]
+            if any(len(pair) != 2 or pair[0] not in self.models for pair in pairs):
+                raise ValueError(f"Expected perception_blur pairs (model, pixels) for models {self.models}; got {blur!r}")
+        for _, value in pairs:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"Expected perception_blur >= 0 (pixels); got {blur!r}")
+        values = dict(pairs)
+        return tuple((m, float(values[m])) for m in self.models if values.get(m, 0) > 0)
+
+    def perception_blur_for(self, model: str) -> float:
+        """The perception blur (pixels) of one model; 0: off."""
+        return dict(self.perception_blur).get(model, 0.0)
 
     def options_for(self, model: str) -> dict[str, str]:
         """The load_forward_model options of one model."""
@@ -161,7 +183,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
 
 
 ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "noise_streams": "chunk",
-                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": 0.0}
+                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -202,7 +224,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     t0 = time.perf_counter()
     if task == "perception":
         res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
-                             method=cfg.method, error_blur=cfg.perception_blur, device=cfg.device)
+                             method=cfg.method, error_blur=cfg.perception_blur_for(name), device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
