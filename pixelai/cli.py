@@ -90,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "network as it is evaluated (default: %(default)s, the paper's)")
     t.add_argument("--width", type=int, default=1,
                    help="hidden layers' size factor of the ConvDecoder (1: the released network; with --init, "
-                        "the checkpoint's; default: %(default)s)")
+                        "the checkpoint's or a multiple of it, which starts from the checkpoint widened to the "
+                        "same function; default: %(default)s)")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     t.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")

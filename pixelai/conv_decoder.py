@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +122,49 @@ class ConvDecoder(ForwardModel):
                 elif not isinstance(layer, nn.Dropout):
                     raise TypeError(f"Expected the decoder's layer types; got {type(layer).__name__}")
         return h.flatten(1).to(mu.dtype), t.reshape(b, n, -1).transpose(1, 2).to(mu.dtype)
+
+    def widened(self, factor: int, *, noise: float = 0.0, seed: int = 0) -> "ConvDecoder":
+        """A ConvDecoder of width `width * factor` that computes the same function (Net2WiderNet):
+        every hidden unit and channel is copied `factor` times, its incoming weights and bias
+        copied, its outgoing weights divided by `factor` (ReLU commutes with the copy). `noise`
+        adds N(0, (noise * std of the tensor)^2) to the copies' incoming weights (seeded), so
+        that training can tell the copies apart: with noise 0 they receive the same gradients
+        forever. Joint normalisation, dropout and metadata are kept.
+        """
+        if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+            raise ValueError(f"Expected factor an int >= 1; got {factor!r}")
+        if not (math.isfinite(noise) and noise >= 0):
+            raise ValueError(f"Expected noise >= 0; got {noise!r}")
+        wide = ConvDecoder(self.joint_min.cpu().numpy(), self.joint_max.cpu().numpy(), joint_names=self.joint_names,
+                           dropout=self.conv_layers[8].p, width=self.width * factor).to(self.joint_min.dtype)
+        gen = torch.Generator().manual_seed(seed)
+
+        def copies(t, dim):  # unit i becomes units i * factor ... i * factor + factor - 1
+            return t.repeat_interleave(factor, dim=dim)
+
+        def jitter(t):
+            return t + noise * t.std() * torch.randn(t.shape, generator=gen, dtype=t.dtype) if noise else t
+
+        old = [m for m in (*self.ff_layers, *self.conv_layers) if isinstance(m, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d))]
+        new = [m for m in (*wide.ff_layers, *wide.conv_layers) if isinstance(m, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d))]
+        cells = self.grid[1] * self.grid[2]  # the second linear layer's outputs are (channel, cell)
+        with torch.no_grad():
+            for i, (a, b) in enumerate(zip(old, new)):
+                w, bias = a.weight.detach().cpu(), a.bias.detach().cpu()
+                out_dim, in_dim = (1, 0) if isinstance(a, nn.ConvTranspose2d) else (0, 1)
+                if i > 0:  # inputs: the previous layer's copies share its outgoing weight
+                    w = copies(w, in_dim) / factor
+                if i < len(old) - 1:  # outputs: copies of each unit (the image channel stays one)
+                    if i == 1:  # Linear -> (channel, 7, 10): copy whole channels
+                        w = copies(w.reshape(-1, cells, w.shape[1]), 0).reshape(-1, w.shape[1])
+                        bias = copies(bias.reshape(-1, cells), 0).reshape(-1)
+                    else:
+                        w, bias = copies(w, out_dim), copies(bias, 0)
+                    w = jitter(w)
+                b.weight.copy_(w)
+                b.bias.copy_(bias)
+        wide.metadata = dict(self.metadata)
+        return wide.to(self.joint_min.device).train(self.training)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def save(self, path, **metadata) -> Path:

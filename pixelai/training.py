@@ -99,13 +99,20 @@ def _plot_curve(history: dict, path: Path) -> None:
     tmp.replace(path)
 
 
+WIDEN_NOISE = 0.01
+"""With --init of a narrower checkpoint: the relative noise on the copied units' incoming weights
+(ConvDecoder.widened); on the shipped decoder it moves the output by a mean squared 1e-5, about 1 %
+of its test error."""
+
+
 def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=None, show_progress: bool = True,
           max_seconds: float | None = None, init=None) -> dict:
     """Train (or resume) in `out_dir`: last.pt (resume state), best.pt (best test checkpoint),
     history.json and loss_curve.png. `dataset_path`: one dataset, or a list of them trained on as
     one (concatenated in that order, then split). Returns the summary. `max_seconds` stops cleanly early
     (resumable). `init`: a ConvDecoder checkpoint to start from (fine-tuning; its joint
-    normalisation is kept) instead of a fresh seeded initialisation."""
+    normalisation is kept) instead of a fresh seeded initialisation; one of a smaller width whose
+    multiple cfg.width is starts widened (ConvDecoder.widened), computing the same function."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
@@ -125,10 +132,13 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
         jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
         model = ConvDecoder(jmin.numpy(), jmax.numpy(), dropout=cfg.dropout, width=cfg.width).to(device)
     else:
-        model = ConvDecoder.from_checkpoint(init).to(device)
-        if model.width != cfg.width:
-            raise ValueError(f"Expected the width of the init checkpoint {init} ({model.width}) as the config's; "
-                             f"got width {cfg.width} (pass --width {model.width})")
+        model = ConvDecoder.from_checkpoint(init)
+        if cfg.width % model.width:
+            raise ValueError(f"Expected a width that is a multiple of the init checkpoint's {init} ({model.width}); "
+                             f"got width {cfg.width} (pass --width {model.width} or a multiple)")
+        if cfg.width != model.width:  # the same function in a wider network, the copies told apart by noise
+            model = model.widened(cfg.width // model.width, noise=WIDEN_NOISE, seed=cfg.seed)
+        model = model.to(device)
         model.conv_layers[8].p = cfg.dropout
     init = None if init is None else str(init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

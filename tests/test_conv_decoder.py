@@ -123,6 +123,29 @@ def test_wider_decoder(tmp_path):
             ConvDecoder(JMIN, JMAX, width=width)
 
 
+def test_widened_decoder_computes_the_same_function():
+    """Net2WiderNet: each unit copied, its outgoing weights shared out; in float64 the image and the
+    Jacobian are the narrow network's to rounding, and noise tells the copies apart."""
+    torch.manual_seed(4)
+    m = ConvDecoder(JMIN, JMAX).double().eval()
+    mu = torch.tensor([[0.54, 0.0, 0.13, -0.70], [0.3, 0.2, -0.2, -0.9]], dtype=torch.float64)
+    for factor in (2, 3):
+        w = m.widened(factor).double().eval()
+        assert w.width == factor and w.grid == (16 * factor, 7, 10)
+        torch.testing.assert_close(w(mu), m(mu), rtol=0, atol=1e-12)
+        torch.testing.assert_close(w.jacobian(mu)[1], m.jacobian(mu)[1], rtol=0, atol=1e-10)
+        assert torch.equal(w.joint_min, m.joint_min) and w.conv_layers[8].p == m.conv_layers[8].p
+    noisy = m.widened(2, noise=0.01, seed=1).double().eval()
+    first = noisy.ff_layers[0].weight
+    assert not torch.equal(first[0::2], first[1::2])  # the copies differ
+    gap = (noisy(mu) - m(mu)).abs().max()
+    assert 0 < gap < 0.05
+    assert torch.equal(m.widened(2, noise=0.01, seed=1).ff_layers[0].weight, noisy.ff_layers[0].weight)  # seeded
+    for bad in (dict(factor=0), dict(factor=1.5), dict(factor=2, noise=-1.0)):
+        with pytest.raises(ValueError, match="Expected"):
+            m.widened(**bad)
+
+
 def test_bad_checkpoints(tmp_path):
     m = ConvDecoder(JMIN, JMAX)
     path = m.save(tmp_path / "d.pt")

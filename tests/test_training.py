@@ -106,6 +106,15 @@ def test_width_setting(dataset, tmp_path):
     with pytest.raises(ValueError, match="--width 2"):  # fine-tuning keeps the checkpoint's width
         train(dataset, tmp_path / "tune", TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10}),
               show_progress=False, init=wide / "best.pt")
+    narrow = tmp_path / "narrow"
+    train(dataset, narrow, TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10}), show_progress=False)
+    widened = tmp_path / "widened"  # a width-1 init trained at width 2 starts from it widened
+    train(dataset, widened, TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10, "width": 2}), show_progress=False,
+          init=narrow / "best.pt")
+    assert ConvDecoder.from_checkpoint(widened / "best.pt").width == 2
+    with pytest.raises(ValueError, match="multiple"):
+        train(dataset, tmp_path / "odd", TrainConfig(**{**CFG, "max_steps": 10, "eval_every": 10, "width": 3}),
+              show_progress=False, init=wide / "best.pt")
 
 
 def _resaved(dataset, path, **config):
