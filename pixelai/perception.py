@@ -253,13 +253,14 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 if blur is None:
                     candidate = mu + laplace_newton_step(jac, e_v, damping=lm)
                 else:
-                    candidate = mu + laplace_newton_step(blur.jacobian(jac, x.shape[1:]), blur(e_v), damping=lm)
+                    e_blur = blur(e_v)
+                    candidate = mu + laplace_newton_step(blur.jacobian(jac, x.shape[1:]), e_blur, damping=lm)
                 if bounds is not None:
                     candidate = torch.maximum(torch.minimum(candidate, bounds[1]), bounds[0])
                 with torch.no_grad():
                     e_new = prediction_error(x, model(candidate))
                     better = (mean_squared(e_new) < error if blur is None
-                              else mean_squared(blur(e_new)) < mean_squared(blur(e_v)))
+                              else mean_squared(blur(e_new)) < mean_squared(e_blur))
                 new_mu = torch.where(better[:, None], candidate, mu)
                 lm = torch.where(better, lm / 3, lm * 10).clamp(1e-6, 1e6)
             else:
