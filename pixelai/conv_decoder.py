@@ -16,6 +16,8 @@ from .forward_model import ForwardModel
 ARCHITECTURE = "pixelai.ConvDecoder"
 ARCHITECTURE_VERSION = 1
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "decoder_sim.pt"
+# The shipped checkpoints by width: 1 is the released architecture, 2 the same trained wider.
+SHIPPED_CHECKPOINTS = {1: SHIPPED_CHECKPOINT, 2: SHIPPED_CHECKPOINT.with_name("decoder_sim_w2.pt")}
 
 # Keys of the authors' released state_dict, in the order of this module's layers.
 _REFERENCE_KEYS = ("ff_layers.0", "ff_layers.2", "conv_layers.0", "conv_layers.2", "conv_layers.4",
@@ -266,7 +268,20 @@ def atomic_torch_save(obj, path: Path) -> None:
         torch.save(obj, tmp)
 
 
-def load_shipped_decoder(*, path=None, device=None) -> ConvDecoder:
-    """The decoder trained on the project's simulated NAO, shipped in pixelai/checkpoints/."""
-    model = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT if path is None else path)
+def load_shipped_decoder(*, path=None, width=None, device=None) -> ConvDecoder:
+    """The decoder trained on the project's simulated NAO, shipped in pixelai/checkpoints/.
+
+    width: 1 (default) the released architecture; 2 the wider one (more accurate, about 3x the
+    cost of a Jacobian). An int or its string ("2", as from the command line). path: another
+    checkpoint instead (its own width); not together with width.
+    """
+    if width is not None and path is not None:
+        raise ValueError(f"Expected either path or width; got path={path!r} and width={width!r}")
+    if path is None:
+        by_name = {str(w): p for w, p in SHIPPED_CHECKPOINTS.items()}
+        key = "1" if width is None else str(width).strip()
+        if isinstance(width, bool) or key not in by_name:
+            raise ValueError(f"Expected width among {sorted(SHIPPED_CHECKPOINTS)}; got {width!r}")
+        path = by_name[key]
+    model = ConvDecoder.from_checkpoint(path)
     return model.to(device) if device is not None else model

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pixelai import ConvDecoder, IMAGE_SHAPE
-from pixelai.conv_decoder import SHIPPED_CHECKPOINT, _load_state, _subpixel_kernel, _subpixel_transpose
+from pixelai.conv_decoder import SHIPPED_CHECKPOINT, SHIPPED_CHECKPOINTS, _load_state, _subpixel_kernel, _subpixel_transpose
 
 JMIN, JMAX = [-0.5, -0.3, -1.5, -1.5], [1.5, 1.0, 1.5, -0.05]
 
@@ -197,28 +197,32 @@ def test_bad_construction_and_inputs():
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
 
 
-SHIPPED_MAX_TEST_MSE = 0.0009  # the shipped stage 5: 0.000836 on its held-out set
-"""The shipped checkpoint's held-out MSE bound: stage 5 recorded 0.000836 on the held-out 5 % of
-the three 36000-sample datasets after 5200 steps from stage 4 (0.000939 on its own held-out set;
-stage 1 0.001495 on the paper's recipe, the authors' figure is 0.0015); the resume state is
-training/decoder_108000_authors (README)."""
+SHIPPED_MAX_TEST_MSE = {1: 0.0009, 2: 0.00072}
+"""The shipped checkpoints' held-out MSE bounds. Width 1 (stage 5) recorded 0.000836 on the
+held-out 5 % of the three 36000-sample datasets after 5200 steps from stage 4 (0.000939 on its
+own held-out set; stage 1 0.001495 on the paper's recipe, the authors' figure is 0.0015); the
+resume state is training/decoder_108000_authors. Width 2 recorded 0.000673 on the held-out 5 %
+of its 108000 samples (training/decoder_width2_108000; README)."""
 
 
-def test_shipped_checkpoint_quality():
-    m = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT)
+@pytest.mark.parametrize("width", sorted(SHIPPED_CHECKPOINTS))
+def test_shipped_checkpoint_quality(width):
+    m = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINTS[width])
     meta = m.metadata
-    assert meta["test_mse"] <= SHIPPED_MAX_TEST_MSE, f"shipped decoder test MSE {meta['test_mse']}"
+    assert m.width == width
+    assert meta["test_mse"] <= SHIPPED_MAX_TEST_MSE[width], f"shipped decoder test MSE {meta['test_mse']}"
     assert "data_seed" in meta and "dataset_provenance" in meta
 
 
-def test_shipped_checkpoint_predicts_the_world(monkeypatch):
+@pytest.mark.parametrize("width, max_mean, max_median", [(1, 0.0012, 0.0008), (2, 0.0009, 0.00065)])
+def test_shipped_checkpoint_predicts_the_world(monkeypatch, width, max_mean, max_median):
     """On fresh seeded poses from the authors' Gaussian (the benchmark's cores), the shipped
-    decoder's mean squared error against the world's observations is 0.00099 (median 0.00066;
-    the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, 0.00102 / 0.00073,
-    README)."""
+    decoders' mean squared error against the world's observations is 0.00099 (median 0.00066;
+    the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, 0.00102 / 0.00073)
+    at width 1 and 0.00079 (median 0.00058) at width 2 (README)."""
     pytest.importorskip("pybullet")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
     from decoder_vs_world import fresh_views, per_image_mse  # python experiments/decoder_vs_world.py
 
-    mse = per_image_mse(SHIPPED_CHECKPOINT, *fresh_views(64, seed=123, world_seed=5))
-    assert mse.mean() < 0.0012 and np.median(mse) < 0.0008, (mse.mean(), np.median(mse))
+    mse = per_image_mse(SHIPPED_CHECKPOINTS[width], *fresh_views(64, seed=123, world_seed=5))
+    assert mse.mean() < max_mean and np.median(mse) < max_median, (mse.mean(), np.median(mse))

@@ -36,6 +36,18 @@ def test_decoder_loads_without_arguments():
     assert isinstance(model, pixelai.ConvDecoder) and not model.training
 
 
+@pytest.mark.parametrize("width", [2, "2"])
+def test_decoder_width_option_loads_the_wider_checkpoint(width):
+    model = load_forward_model("decoder", width=width)
+    assert model.width == 2 and load_forward_model("decoder", width="1").width == 1
+
+
+@pytest.mark.parametrize("options", [{"width": 3}, {"width": "wide"}, {"width": 2.5}, {"width": True}, {"width": 2, "path": "x.pt"}])
+def test_decoder_bad_width_option_says_what_is_expected(options):
+    with pytest.raises(ValueError, match="Expected"):
+        load_forward_model("decoder", **options)
+
+
 def _fake_entry_points(monkeypatch, value):
     ep = md.EntryPoint(name="constant", value=value, group=registry.ENTRY_POINT_GROUP)
 
