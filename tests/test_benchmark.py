@@ -1,6 +1,8 @@
 """The benchmark machinery (trial sets, resumable results, reports) and a reduced regression run."""
 
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -402,3 +404,36 @@ def test_action_stop_rules_known_answer(monkeypatch):
     # trial 0 stops in its pause (step 50, 5 deg off: lost), trial 1 20 steps into its plateau (step 70, 1 deg off)
     assert (got["trial_steps"], got["lost"], got["gained"], got["success_rate"]) == (120, 1, 0, 0.5)
     assert got["trial_steps_ratio"] == 0.6
+
+
+def test_a_worker_stops_when_its_parent_is_killed():
+    """The benchmark's workers watch their parent: killed outright, it leaves no worker running on."""
+    if not os.path.isdir("/proc/self"):
+        pytest.skip("needs /proc to see whether a process lives")
+    import signal
+    import subprocess
+    import sys
+
+    child = ("import sys; from pixelai.benchmark.run import _exit_with_parent; "
+             "_exit_with_parent(int(sys.argv[1]), poll=0.05)")
+    parent_code = ("import os, subprocess, sys, time; "
+                   f"p = subprocess.Popen([sys.executable, '-c', {child!r}, str(os.getpid())]); "
+                   "print(p.pid, flush=True); time.sleep(120)")
+    parent = subprocess.Popen([sys.executable, "-c", parent_code], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    time.sleep(0.5)
+    assert _alive(worker), "the worker should run while its parent lives"
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _alive(worker)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

@@ -16,6 +16,7 @@ import json
 import math
 import os
 import platform
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -275,9 +276,20 @@ class _ChunkRunner:
 _WORKER: _ChunkRunner | None = None
 
 
-def _worker_init(out: Path, cfg: BenchmarkConfig, threads: int) -> None:
+def _worker_init(out: Path, cfg: BenchmarkConfig, threads: int, parent: int) -> None:
     global _WORKER
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     _WORKER = _ChunkRunner(out, cfg, threads)
+
+
+def _exit_with_parent(parent: int, poll: float = 1.0) -> None:
+    """Stop this worker once its parent (pid `parent`, passed in: it may be gone before this starts)
+    is gone. A parent killed outright (SIGTERM, SIGKILL; Ctrl-C
+    reaches the workers themselves) cannot stop its pool, whose workers would go on with the
+    chunks already queued to them; a chunk is written atomically, so nothing is left half-written."""
+    while os.getppid() == parent:
+        time.sleep(poll)
+    os._exit(1)
 
 
 def _worker_run(job) -> tuple:
@@ -335,7 +347,7 @@ def _run_in_workers(out: Path, cfg: BenchmarkConfig, jobs: list, bars: dict, wor
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                             initargs=(out, cfg, _worker_threads(workers))) as pool:
+                             initargs=(out, cfg, _worker_threads(workers), os.getpid())) as pool:
         futures = [pool.submit(_worker_run, job) for job in jobs]
         try:
             for future in as_completed(futures):
