@@ -284,9 +284,9 @@ def _worker_init(out: Path, cfg: BenchmarkConfig, threads: int, parent: int) -> 
 
 def _exit_with_parent(parent: int, poll: float = 1.0) -> None:
     """Stop this worker once its parent (pid `parent`, passed in: it may be gone before this starts)
-    is gone. A parent killed outright (SIGTERM, SIGKILL; Ctrl-C
-    reaches the workers themselves) cannot stop its pool, whose workers would go on with the
-    chunks already queued to them; a chunk is written atomically, so nothing is left half-written."""
+    is gone. A parent killed outright (SIGTERM, SIGKILL; Ctrl-C reaches the workers themselves)
+    cannot stop its pool, whose workers would go on with the chunks already queued to them; a
+    chunk is written atomically, so nothing is left half-written."""
     while os.getppid() == parent:
         time.sleep(poll)
     os._exit(1)
