@@ -17,7 +17,7 @@ def _make_dataset(args) -> int:
 
     cfg = DatasetConfig(samples=args.samples, uniform_fraction=args.uniform_fraction,
                         operator_fraction=args.operator_fraction, seed=args.seed, min_coverage=args.min_coverage,
-                        noise_std=args.noise_std, gaussian=args.gaussian,
+                        max_coverage=args.max_coverage, noise_std=args.noise_std, gaussian=args.gaussian,
                         resolution=tuple(args.resolution) if args.resolution else None)
     data = make_dataset(cfg, show_progress=not args.quiet)
     path = save_dataset(data, args.out)
@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="seed of every random choice and of the pixel noise (default: %(default)s)")
     d.add_argument("--min-coverage", type=float, default=0.04,
                    help="keep a view only if the arm covers more than this fraction of it (default: %(default)s)")
+    d.add_argument("--max-coverage", type=float, default=1.0,
+                   help="and only if it covers at most this fraction: below 1, a set of the views where little of "
+                        "the arm is seen (default: %(default)s)")
     d.add_argument("--noise-std", type=float, default=0.007,
                    help="Gaussian pixel noise std on [0, 1], as the paper's simulated camera (default: %(default)s)")
     d.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"),

@@ -8,7 +8,9 @@
    the benchmark draws its cores from).
 
 Every kept view passes the same coverage filter: the arm covers more than `min_coverage` of
-the frame (facts.md: 4 %, the benchmark's filter for cores). Needs pybullet (renderers).
+the frame (facts.md: 4 %, the benchmark's filter for cores) and, when `max_coverage` is below 1,
+at most `max_coverage`: a set of the views where little of the arm is seen, in which the decoder's
+perception is least accurate (see README, decoder). Needs pybullet (renderers).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ class DatasetConfig:
     operator_fraction: float = 0.20
     seed: int = 0
     min_coverage: float = 0.04
+    max_coverage: float = 1.0
     noise_std: float = 0.007
     camera_rate_hz: float = 15.0
     operator_speed: float = 0.6  # rad/s, typical joint-space speed of the operator's hand
@@ -52,8 +55,9 @@ class DatasetConfig:
         fr = (self.uniform_fraction, self.operator_fraction)
         if not all(0 < f < 1 for f in fr) or sum(fr) >= 1:
             raise ValueError(f"Expected fractions in (0, 1) with a sum below 1; got {fr}")
-        if not 0 <= self.min_coverage < 1:
-            raise ValueError(f"Expected min_coverage in [0, 1); got {self.min_coverage}")
+        if not 0 <= self.min_coverage < self.max_coverage <= 1:
+            raise ValueError("Expected 0 <= min_coverage < max_coverage <= 1; got "
+                             f"min_coverage={self.min_coverage}, max_coverage={self.max_coverage}")
         if not (self.noise_std >= 0 and self.camera_rate_hz > 0 and self.operator_speed > 0 and 0 < self.centre_box <= 0.5):
             raise ValueError("Expected noise_std >= 0, camera_rate_hz > 0, operator_speed > 0, centre_box in (0, 0.5]; got "
                              f"{self.noise_std}, {self.camera_rate_hz}, {self.operator_speed}, {self.centre_box}")
@@ -72,7 +76,7 @@ _UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
 
 def _keep(world, q, cfg) -> np.ndarray | None:
     obs = world.reset(q)
-    return obs[0] if world.arm_coverage() > cfg.min_coverage else None
+    return obs[0] if cfg.min_coverage < world.arm_coverage() <= cfg.max_coverage else None
 
 
 def _collect(world, n, draw, cfg, progress=None):

@@ -65,6 +65,22 @@ def test_bad_config():
         DatasetConfig(samples=0)
     with pytest.raises(ValueError, match="gaussian"):
         DatasetConfig(gaussian="mine")
+    with pytest.raises(ValueError, match="max_coverage"):
+        DatasetConfig(min_coverage=0.2, max_coverage=0.1)
+    with pytest.raises(ValueError, match="max_coverage"):
+        DatasetConfig(max_coverage=1.5)
+
+
+def test_max_coverage_keeps_only_views_where_little_of_the_arm_is_seen():
+    from renderers.nao_world import NaoWorld
+
+    data = make_dataset(DatasetConfig(samples=30, seed=6, max_coverage=0.15), show_progress=False)
+    assert data["provenance"]["config"]["max_coverage"] == 0.15
+    assert np.bincount(data["method"], minlength=3).tolist() == [8, 6, 16]
+    with NaoWorld() as w:
+        for q in data["angles"]:
+            w.reset(q.astype(np.float64))
+            assert 0.04 < w.arm_coverage() <= 0.15
 
 
 def test_authors_gaussian_option(small):
