@@ -1,7 +1,7 @@
 """How a model's perception error splits: within-1-degree rates, and bias per core against spread.
 
     python experiments/perception_error_breakdown.py --results results/full_perception
-        [--model decoder] [--levels 1 2] [--out RESULTS/perception_breakdown.json]
+        [--model decoder] [--levels 1 2] [--coverage-split 0.2] [--out RESULTS/perception_breakdown.json]
 
 Reads the benchmark's per-trial results (trials.csv) and prints, per level:
 - the share of trials with every joint within 1 deg of the truth, and per joint;
@@ -9,7 +9,10 @@ Reads the benchmark's per-trial results (trials.csv) and prints, per level:
 - per core (its 10 tests share the true pose): the mean signed error of mu - truth (the core's
   bias: what the model's minimum is off by there) and the spread of the tests around it; the
   mean over cores of |bias| against the mean within-core std says whether the error is the
-  model's (bias) or the search's (spread).
+  model's (bias) or the search's (spread);
+- with --coverage-split C, the same figures for the cores whose view the arm covers at most C of
+  (rendered in the world from the run's trials.npz) and for the rest: where little of the arm is
+  seen, an image error moves the minimum further.
 Writes the figures as JSON (default: beside trials.csv).
 """
 
@@ -63,22 +66,42 @@ def breakdown(core: np.ndarray, mu: np.ndarray, truth: np.ndarray) -> dict:
             "mean_within_core_std_deg": per_joint(spread.mean(axis=0))}
 
 
+def core_coverage(results: Path) -> np.ndarray:
+    """(cores,) fraction of each core's view the arm covers, rendered from RESULTS/trials.npz."""
+    from renderers.nao_world import NaoWorld
+
+    with np.load(results / "trials.npz") as f:
+        cores = f["cores"]
+    with NaoWorld() as world:
+        return np.array([(world.reset(q.astype(np.float64)), world.arm_coverage())[1] for q in cores])
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", type=Path, required=True, help="a benchmark results directory (with trials.csv)")
     ap.add_argument("--model", default="decoder", help="the model's name in the results (default: %(default)s)")
     ap.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3], choices=[1, 2, 3],
                     help="levels to analyse, those present in the results (default: 1 2 3)")
+    ap.add_argument("--coverage-split", type=float, default=None, metavar="C",
+                    help="also split the cores at this arm coverage of their view, e.g. 0.2 (needs pybullet)")
     ap.add_argument("--out", type=Path, default=None, help="JSON output (default: RESULTS/perception_breakdown.json)")
     args = ap.parse_args(argv)
     csv_path = args.results / "trials.csv"
     if not csv_path.is_file():
         ap.error(f"Expected the benchmark's per-trial results at {csv_path}; got no file")
+    if args.coverage_split is not None and not 0 < args.coverage_split < 1:
+        ap.error(f"Expected --coverage-split in (0, 1); got {args.coverage_split}")
+    coverage = core_coverage(args.results) if args.coverage_split is not None else None
     report = {"results": str(args.results), "model": args.model, "levels": {}}
     for level in args.levels:
         core, mu, truth = load_trials(csv_path, args.model, level)
         if len(core):
             report["levels"][str(level)] = breakdown(core, mu, truth)
+            if coverage is not None:
+                low = coverage[core] <= args.coverage_split
+                report["levels"][str(level)]["by_coverage"] = {
+                    f"coverage <= {args.coverage_split}": breakdown(core[low], mu[low], truth[low]),
+                    f"coverage > {args.coverage_split}": breakdown(core[~low], mu[~low], truth[~low])}
     if not report["levels"]:
         ap.error(f"Expected {args.model} perception trials at levels {args.levels} in {csv_path}; got none")
     atomic_text(args.out or args.results / "perception_breakdown.json", json.dumps(report, indent=2))
