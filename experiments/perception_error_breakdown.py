@@ -72,8 +72,12 @@ def core_coverage(results: Path) -> np.ndarray:
 
     with np.load(results / "trials.npz") as f:
         cores = f["cores"]
+    coverage = []
     with NaoWorld() as world:
-        return np.array([(world.reset(q.astype(np.float64)), world.arm_coverage())[1] for q in cores])
+        for q in cores:
+            world.reset(q.astype(np.float64))
+            coverage.append(world.arm_coverage())
+    return np.array(coverage)
 
 
 def main(argv=None) -> dict:
