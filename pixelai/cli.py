@@ -31,7 +31,9 @@ def _train(args) -> int:
     cfg = TrainConfig(lr=args.lr, lr_decay=args.lr_decay, lr_decay_every=args.lr_decay_every,
                       batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
-                      dropout=args.dropout, width=args.width)
+                      dropout=args.dropout, width=args.width, fixed_point_weight=args.fixed_point_weight,
+                      fixed_point_blur=args.fixed_point_blur, fixed_point_scale_deg=args.fixed_point_scale,
+                      fixed_point_batch=args.fixed_point_batch)
     dataset = args.dataset[0] if len(args.dataset) == 1 else args.dataset
     summary = train(dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
                     max_seconds=args.max_seconds, init=args.init)
@@ -95,6 +97,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hidden layers' size factor of the ConvDecoder (1: the released network; with --init, "
                         "the checkpoint's or a multiple of it, which starts from the checkpoint widened to the "
                         "same function; default: %(default)s)")
+    t.add_argument("--fixed-point-weight", type=float, default=0.0,
+                   help="weight of the penalty on the shift of perception's fixed point from the true pose "
+                        "(pixelai/fixed_point_loss.py) added to the MSE; 0: the paper's MSE alone (default: %(default)s)")
+    t.add_argument("--fixed-point-blur", type=float, default=2.0,
+                   help="std (pixels) of the blur perception sees its error through, in that penalty "
+                        "(the benchmark's decoder default; default: %(default)s)")
+    t.add_argument("--fixed-point-scale", type=float, default=5.0,
+                   help="shift (deg) above which the penalty grows linearly, not quadratically (default: %(default)s)")
+    t.add_argument("--fixed-point-batch", type=int, default=50,
+                   help="samples of each mini-batch the penalty is computed on (default: %(default)s)")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     t.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")

@@ -3,6 +3,12 @@
 Adam (lr 1e-4), lr x0.95 every 5000 steps, mini-batch 200, MSE, dropout 0.15 before the last
 layer, 10 % held out for testing; the checkpoint with the best test error is kept, and training
 stops once the test error has not improved for `patience` steps.
+
+`fixed_point_weight` > 0 (an extension) adds to the MSE a penalty on where perception would settle
+with the network (pixelai.fixed_point_loss): the shift of its fixed point from the true pose, on
+the first `fixed_point_batch` samples of each mini-batch, with the Jacobian taken in eval mode and
+held fixed; the best checkpoint is then the one with the lowest MSE + weight * penalty on the
+held-out set.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from tqdm import tqdm
 from .atomic_io import atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_datasets
+from .fixed_point_loss import fixed_point_penalty, fixed_point_shift
 
 
 @dataclass(frozen=True)
@@ -37,6 +44,10 @@ class TrainConfig:
     threads: int | None = None
     dropout: float = 0.15
     width: int = 1
+    fixed_point_weight: float = 0.0
+    fixed_point_blur: float = 2.0
+    fixed_point_scale_deg: float = 5.0
+    fixed_point_batch: int = 50
 
     def __post_init__(self):
         if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
@@ -49,13 +60,21 @@ class TrainConfig:
             raise ValueError(f"Expected dropout in [0, 1); got {self.dropout}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 1:
             raise ValueError(f"Expected width an int >= 1 (ConvDecoder); got {self.width!r}")
+        if not (self.fixed_point_weight >= 0 and self.fixed_point_blur >= 0 and self.fixed_point_scale_deg > 0
+                and self.fixed_point_batch > 0):
+            raise ValueError("Expected fixed_point_weight >= 0, fixed_point_blur >= 0 (px), fixed_point_scale_deg > 0 "
+                             f"and fixed_point_batch >= 1; got {self}")
+        if self.fixed_point_weight > 0 and self.fixed_point_batch > self.batch_size:
+            raise ValueError(f"Expected fixed_point_batch <= batch_size ({self.batch_size}) with the fixed-point "
+                             f"penalty on; got {self.fixed_point_batch}")
 
 
 RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on other threads
 
 
 def _run_identity(config: dict) -> dict:
-    config = {"dropout": 0.15, "width": 1, **config}  # states written before these were settings
+    config = {"dropout": 0.15, "width": 1, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
+              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, **config}  # states written before these were settings
     return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
 
 
@@ -78,6 +97,35 @@ def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, bat
     return total / images.numel()
 
 
+def _fixed_point_loss(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, cfg: TrainConfig,
+                      pred: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(penalty, delta (B, n) rad) of fixed_point_loss on these samples; pred: the network's
+    output on them with its graph (training), None: computed here in eval mode."""
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        jac = model.jacobian(angles)[1]
+    model.train(was_training)
+    pred = model(angles) if pred is None else pred
+    delta = fixed_point_shift(jac, images - pred, blur=cfg.fixed_point_blur)
+    return fixed_point_penalty(delta, np.deg2rad(cfg.fixed_point_scale_deg)), delta
+
+
+@torch.no_grad()
+def evaluate_fixed_point(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, cfg: TrainConfig,
+                         batch: int = 250) -> tuple[float, list[float]]:
+    """(mean penalty, per-joint mean |delta| in degrees) of fixed_point_loss, in eval mode."""
+    was_training = model.training
+    model.eval()
+    pens, deltas = [], []
+    for i in range(0, len(angles), batch):
+        pen, delta = _fixed_point_loss(model, angles[i:i + batch], images[i:i + batch], cfg)
+        pens.append(pen.item() * len(delta))
+        deltas.append(delta.abs())
+    model.train(was_training)
+    return sum(pens) / len(angles), torch.rad2deg(torch.cat(deltas).mean(0)).tolist()
+
+
 def _plot_curve(history: dict, path: Path) -> None:
     import matplotlib
 
@@ -85,13 +133,18 @@ def _plot_curve(history: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.semilogy(history["step"], history["train"], label="train (running mean)")
+    train_label = "train, MSE + weight x penalty" if history.get("test_shift_deg") else "train"
+    ax.semilogy(history["step"], history["train"], label=f"{train_label} (running mean)")
     ax.semilogy(history["step"], history["test"], label="test")
     ax.axhline(0.0015, color="grey", ls=":", label="target 0.0015")
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("MSE per pixel")
-    ax.legend()
+    ax.legend(loc="upper left")
     ax.grid(alpha=0.3)
+    if history.get("test_shift_deg"):
+        right = ax.twinx()
+        right.plot(history["step"], np.mean(history["test_shift_deg"], axis=1), color="C3", ls="--")
+        right.set_ylabel("test fixed-point shift, mean over joints (deg)", color="C3")
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=120)
@@ -146,6 +199,10 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     gen = torch.Generator().manual_seed(cfg.seed)
     step, best, best_step, elapsed = 0, float("inf"), 0, 0.0
     history = {"step": [], "train": [], "test": []}
+    fixed_point = cfg.fixed_point_weight > 0
+    if fixed_point:  # the held-out penalty on up to 1000 test samples spread over the datasets
+        history.update(test_objective=[], test_shift_deg=[])
+        fp_rows = torch.linspace(0, len(xt) - 1, min(1000, len(xt))).long().to(device)
     last = out / "last.pt"
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=True)
@@ -190,7 +247,12 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                 order, pos = torch.randperm(len(xa), generator=gen), 0
             idx = order[pos:pos + cfg.batch_size].to(device)
             pos += cfg.batch_size
-            loss = torch.nn.functional.mse_loss(model(xa[idx]), ya[idx])
+            pred = model(xa[idx])
+            loss = torch.nn.functional.mse_loss(pred, ya[idx])
+            if fixed_point:
+                sub = idx[:cfg.fixed_point_batch]
+                loss = loss + cfg.fixed_point_weight * _fixed_point_loss(
+                    model, xa[sub], ya[sub], cfg, pred[:cfg.fixed_point_batch])[0]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -204,9 +266,16 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                 history["train"].append(float(np.mean(running)))
                 history["test"].append(test)
                 running = []
-                if test < best:
-                    best, best_step = test, step
-                    model.save(out / "best.pt", test_mse=test, step=step, **meta)
+                objective, extra = test, {}
+                if fixed_point:
+                    penalty, shift = evaluate_fixed_point(model, xt[fp_rows], yt[fp_rows], cfg)
+                    objective = test + cfg.fixed_point_weight * penalty
+                    history["test_objective"].append(objective)
+                    history["test_shift_deg"].append(shift)
+                    extra = {"test_objective": objective, "test_shift_deg": shift}
+                if objective < best:
+                    best, best_step = objective, step
+                    model.save(out / "best.pt", test_mse=test, step=step, **extra, **meta)
                 bar.set_postfix(test=f"{test:.5f}", best=f"{best:.5f}")
                 elapsed = time.perf_counter() - t_start
                 save_state()
@@ -219,7 +288,8 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     finally:
         bar.close()
     elapsed = time.perf_counter() - t_start
-    summary = {"best_test_mse": best, "best_step": best_step, "steps": step, "seconds": elapsed,
+    best_key = "best_test_objective" if fixed_point else "best_test_mse"
+    summary = {best_key: best, "best_step": best_step, "steps": step, "seconds": elapsed,
                "stop_reason": stop_reason, "device": str(device), "threads": torch.get_num_threads()}
     atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -1,0 +1,95 @@
+"""Where a decoder's perception would settle at the benchmark's cores, without running it.
+
+    python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --trials results/RUN
+        [--results results/RUN] [--level 1] [--blur 2] [--out FILE.json]
+
+For each core of the run's trials.npz (its true pose q and the world's view x there) it takes the
+checkpoint's linearised fixed-point shift delta = (J^T B^2 J)^-1 J^T B^2 (x - g(q))
+(pixelai.fixed_point_loss, B the benchmark's 2-px perception blur) and prints the mean |delta|
+per joint over the cores: what the per-joint MAE of perception would be if every test of a core
+ended at its fixed point. With --results (a perception run of the first checkpoint on those
+trials) it also prints, per joint, the correlation between delta and the run's per-core mean
+signed error mu - q at --level, and the run's mean |that bias|: how much of the measured error the
+shift explains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pixelai.atomic_io import atomic_text  # noqa: E402
+from pixelai.constants import JOINT_NAMES  # noqa: E402
+from pixelai.conv_decoder import ConvDecoder  # noqa: E402
+from pixelai.fixed_point_loss import fixed_point_shift  # noqa: E402
+from perception_error_breakdown import load_trials  # noqa: E402
+
+
+def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float) -> np.ndarray:
+    """(C, n) delta in degrees at each core (float64)."""
+    model = ConvDecoder.from_checkpoint(checkpoint).eval()
+    g, jac = model.jacobian(torch.as_tensor(cores, dtype=torch.float32))
+    residual = torch.as_tensor(views, dtype=torch.float64) - g.double().reshape(views.shape)
+    return np.degrees(fixed_point_shift(jac.double(), residual, blur=blur).numpy())
+
+
+def run_bias(results: Path, level: int, n_cores: int) -> np.ndarray:
+    """(C, n) the run's per-core mean signed error mu - q (deg) of the decoder's perception at a level."""
+    core, mu, truth = load_trials(results / "trials.csv", "decoder", level)
+    if core.size == 0:
+        raise ValueError(f"Expected decoder perception trials at level {level} in {results / 'trials.csv'}; got none")
+    signed = np.degrees(mu - truth)
+    return np.array([np.nanmean(signed[core == c], axis=0) for c in range(n_cores)])
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoints", nargs="+", type=Path, help="ConvDecoder checkpoints")
+    ap.add_argument("--trials", type=Path, required=True, help="a benchmark results directory with trials.npz")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="a perception run of the first checkpoint on those trials, to compare with")
+    ap.add_argument("--level", type=int, default=1, choices=(1, 2, 3), help="level of that run (default: %(default)s)")
+    ap.add_argument("--blur", type=float, default=2.0,
+                    help="perception's error blur (px; the benchmark's decoder default: %(default)s)")
+    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    args = ap.parse_args(argv)
+    if args.blur < 0:
+        ap.error(f"Expected --blur >= 0 (pixels); got {args.blur}")
+    trials_file = args.trials / "trials.npz"
+    if not trials_file.is_file():
+        ap.error(f"Expected a benchmark's trials.npz in {args.trials}; got no such file")
+    trials = np.load(trials_file)
+    cores, views = trials["cores"], trials["core_images"]
+    report = {"trials": str(args.trials), "blur": args.blur, "cores": len(cores), "checkpoints": {}}
+    shifts = {}
+    for path in args.checkpoints:
+        shifts[path] = core_shifts(path, cores, views, args.blur)
+        mean_abs = np.abs(shifts[path]).mean(axis=0)
+        report["checkpoints"][str(path)] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, mean_abs)}
+        print(f"{path}: mean |shift| at the {len(cores)} cores (deg) " +
+              " / ".join(f"{v:.3f}" for v in mean_abs) + f" ({', '.join(JOINT_NAMES)})")
+    if args.results is not None:
+        bias = run_bias(args.results, args.level, len(cores))
+        first = shifts[args.checkpoints[0]]
+        corr = [float(np.corrcoef(first[:, k], bias[:, k])[0, 1]) for k in range(len(JOINT_NAMES))]
+        report["run"] = {"results": str(args.results), "level": args.level, "checkpoint": str(args.checkpoints[0]),
+                         "correlation": dict(zip(JOINT_NAMES, corr)),
+                         "mean_abs_bias_deg": {j: round(float(v), 3) for j, v in
+                                               zip(JOINT_NAMES, np.abs(bias).mean(axis=0))}}
+        print(f"{args.results} level {args.level}: correlation of shift and per-core bias " +
+              " / ".join(f"{c:.2f}" for c in corr) + "; mean |bias| (deg) " +
+              " / ".join(f"{v:.3f}" for v in np.abs(bias).mean(axis=0)))
+    if args.out is not None:
+        atomic_text(args.out, json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
