@@ -7,7 +7,7 @@ For each core of the run's trials.npz (its true pose q and the world's view x th
 checkpoint's linearised fixed-point shift delta = (J^T B^2 J)^-1 J^T B^2 (x - g(q))
 (pixelai.fixed_point_loss, B the benchmark's 2-px perception blur) and prints the mean |delta|
 per joint over the cores: what the per-joint MAE of perception would be if every test of a core
-ended at its fixed point. With --results (a perception run of the first checkpoint on those
+ended at its linearised fixed point. With --results (a perception run of the first checkpoint on those
 trials) it also prints, per joint, the correlation between delta and the run's per-core mean
 signed error mu - q at --level, and the run's mean |that bias|: how much of the measured error the
 shift explains.
@@ -46,7 +46,13 @@ def run_bias(results: Path, level: int, n_cores: int) -> np.ndarray:
     if core.size == 0:
         raise ValueError(f"Expected decoder perception trials at level {level} in {results / 'trials.csv'}; got none")
     signed = np.degrees(mu - truth)
-    return np.array([np.nanmean(signed[core == c], axis=0) for c in range(n_cores)])
+    finite = np.isfinite(signed).all(axis=1)  # a failed trial has no final belief
+    core, signed = core[finite], signed[finite]
+    missing = sorted(set(range(n_cores)) - set(core.tolist()))
+    if missing:
+        raise ValueError(f"Expected finite decoder perception trials at every core at level {level}; got none at "
+                         f"cores {missing}")
+    return np.array([signed[core == c].mean(axis=0) for c in range(n_cores)])
 
 
 def main(argv=None) -> dict:

@@ -14,6 +14,7 @@ held-out set.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from .atomic_io import atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_datasets
 from .fixed_point_loss import fixed_point_penalty, fixed_point_shift
+from .perception import eval_mode
 
 
 @dataclass(frozen=True)
@@ -60,10 +62,15 @@ class TrainConfig:
             raise ValueError(f"Expected dropout in [0, 1); got {self.dropout}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 1:
             raise ValueError(f"Expected width an int >= 1 (ConvDecoder); got {self.width!r}")
-        if not (self.fixed_point_weight >= 0 and self.fixed_point_blur >= 0 and self.fixed_point_scale_deg > 0
-                and self.fixed_point_batch > 0):
-            raise ValueError("Expected fixed_point_weight >= 0, fixed_point_blur >= 0 (px), fixed_point_scale_deg > 0 "
-                             f"and fixed_point_batch >= 1; got {self}")
+        for name, low, unit in (("fixed_point_weight", 0.0, ""), ("fixed_point_blur", 0.0, " (pixels)")):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= low):
+                raise ValueError(f"Expected a finite {name} >= {low}{unit}; got {value!r}")
+        if not (math.isfinite(self.fixed_point_scale_deg) and self.fixed_point_scale_deg > 0):
+            raise ValueError(f"Expected a finite fixed_point_scale_deg > 0 (deg); got {self.fixed_point_scale_deg!r}")
+        batch = self.fixed_point_batch
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"Expected fixed_point_batch an int >= 1; got {batch!r}")
         if self.fixed_point_weight > 0 and self.fixed_point_batch > self.batch_size:
             raise ValueError(f"Expected fixed_point_batch <= batch_size ({self.batch_size}) with the fixed-point "
                              f"penalty on; got {self.fixed_point_batch}")
@@ -99,30 +106,28 @@ def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, bat
 
 def _fixed_point_loss(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, cfg: TrainConfig,
                       pred: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(penalty, delta (B, n) rad) of fixed_point_loss on these samples; pred: the network's
-    output on them with its graph (training), None: computed here in eval mode."""
-    was_training = model.training
-    model.eval()
-    with torch.no_grad():
-        jac = model.jacobian(angles)[1]
-    model.train(was_training)
-    pred = model(angles) if pred is None else pred
+    """(penalty (rad^2), delta (B, n) rad) of fixed_point_loss on angles (B, n) rad and images
+    (B, 1, 56, 80), the Jacobian and (unless given) the prediction taken in eval mode, the
+    prediction with its graph. pred: the network's output on them, when it is the eval-mode one
+    (no dropout)."""
+    with eval_mode(model):
+        with torch.no_grad():
+            jac = model.jacobian(angles)[1]
+        pred = model(angles) if pred is None else pred
     delta = fixed_point_shift(jac, images - pred, blur=cfg.fixed_point_blur)
-    return fixed_point_penalty(delta, np.deg2rad(cfg.fixed_point_scale_deg)), delta
+    return fixed_point_penalty(delta, math.radians(cfg.fixed_point_scale_deg)), delta
 
 
 @torch.no_grad()
 def evaluate_fixed_point(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, cfg: TrainConfig,
                          batch: int = 250) -> tuple[float, list[float]]:
-    """(mean penalty, per-joint mean |delta| in degrees) of fixed_point_loss, in eval mode."""
-    was_training = model.training
-    model.eval()
+    """(mean penalty (rad^2), per-joint mean |delta| (deg)) of fixed_point_loss on angles (N, n)
+    rad and images (N, 1, 56, 80), in eval mode."""
     pens, deltas = [], []
     for i in range(0, len(angles), batch):
         pen, delta = _fixed_point_loss(model, angles[i:i + batch], images[i:i + batch], cfg)
         pens.append(pen.item() * len(delta))
         deltas.append(delta.abs())
-    model.train(was_training)
     return sum(pens) / len(angles), torch.rad2deg(torch.cat(deltas).mean(0)).tolist()
 
 
@@ -136,9 +141,11 @@ def _plot_curve(history: dict, path: Path) -> None:
     train_label = "train, MSE + weight x penalty" if history.get("test_shift_deg") else "train"
     ax.semilogy(history["step"], history["train"], label=f"{train_label} (running mean)")
     ax.semilogy(history["step"], history["test"], label="test")
+    if history.get("test_objective"):
+        ax.semilogy(history["step"], history["test_objective"], label="test, MSE + weight x penalty")
     ax.axhline(0.0015, color="grey", ls=":", label="target 0.0015")
     ax.set_xlabel("optimiser step")
-    ax.set_ylabel("MSE per pixel")
+    ax.set_ylabel("MSE per pixel" + (" (+ weight x penalty, rad^2)" if history.get("test_objective") else ""))
     ax.legend(loc="upper left")
     ax.grid(alpha=0.3)
     if history.get("test_shift_deg"):
@@ -197,7 +204,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    step, best, best_step, elapsed = 0, float("inf"), 0, 0.0
+    step, best, best_step, best_mse, elapsed = 0, float("inf"), 0, float("inf"), 0.0
     history = {"step": [], "train": [], "test": []}
     fixed_point = cfg.fixed_point_weight > 0
     if fixed_point:  # the held-out penalty on up to 1000 test samples spread over the datasets
@@ -217,6 +224,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
         gen.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         step, best, best_step, elapsed = state["step"], state["best"], state["best_step"], state["elapsed"]
+        best_mse = state.get("best_mse", best)  # states written before the penalty: best was the MSE
         history = json.loads(state["history"])
         order, pos = state["order"], state["pos"]
     else:
@@ -230,7 +238,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     def save_state():
         atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                            "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step,
-                           "best": best, "best_step": best_step, "elapsed": elapsed, "config": asdict(cfg),
+                           "best": best, "best_step": best_step, "best_mse": best_mse, "elapsed": elapsed, "config": asdict(cfg),
                            "dataset": dataset_key, "init": init, "history": json.dumps(history),
                            "order": order, "pos": pos}, last)
         atomic_text(out / "history.json", json.dumps(history))
@@ -251,8 +259,8 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
             loss = torch.nn.functional.mse_loss(pred, ya[idx])
             if fixed_point:
                 sub = idx[:cfg.fixed_point_batch]
-                loss = loss + cfg.fixed_point_weight * _fixed_point_loss(
-                    model, xa[sub], ya[sub], cfg, pred[:cfg.fixed_point_batch])[0]
+                same = pred[:cfg.fixed_point_batch] if model.conv_layers[8].p == 0 else None  # else re-run, no dropout
+                loss = loss + cfg.fixed_point_weight * _fixed_point_loss(model, xa[sub], ya[sub], cfg, same)[0]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -274,7 +282,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                     history["test_shift_deg"].append(shift)
                     extra = {"test_objective": objective, "test_shift_deg": shift}
                 if objective < best:
-                    best, best_step = objective, step
+                    best, best_step, best_mse = objective, step, test
                     model.save(out / "best.pt", test_mse=test, step=step, **extra, **meta)
                 bar.set_postfix(test=f"{test:.5f}", best=f"{best:.5f}")
                 elapsed = time.perf_counter() - t_start
@@ -288,8 +296,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     finally:
         bar.close()
     elapsed = time.perf_counter() - t_start
-    best_key = "best_test_objective" if fixed_point else "best_test_mse"
-    summary = {best_key: best, "best_step": best_step, "steps": step, "seconds": elapsed,
+    summary = {"best_test_mse": best_mse, **({"best_test_objective": best} if fixed_point else {}), "best_step": best_step, "steps": step, "seconds": elapsed,
                "stop_reason": stop_reason, "device": str(device), "threads": torch.get_num_threads()}
     atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pixelai import InferenceParams, perceive
+from pixelai import ConvDecoder, InferenceParams, perceive
 from pixelai.fixed_point_loss import fixed_point_penalty, fixed_point_shift
 from pixelai.free_energy import jacobian_forward
 from pixelai.training import TrainConfig, train
@@ -52,6 +52,10 @@ def test_shift_checks_shapes_and_is_differentiable():
     assert residual.grad is not None and residual.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="Expected jac"):
         fixed_point_shift(jac, residual[:, :, :2])
+    with pytest.raises(ValueError, match="blur >= 0"):
+        fixed_point_shift(jac, residual, blur=-1.0)
+    with pytest.raises(ValueError, match="one dtype"):
+        fixed_point_shift(jac.float(), residual)
 
 
 def test_penalty_is_quadratic_below_its_scale_and_linear_above():
@@ -70,13 +74,64 @@ def test_training_with_the_penalty_records_it_and_selects_on_it(dataset, tmp_pat
     assert len(hist["test_shift_deg"]) == len(hist["step"]) == 2 and len(hist["test_shift_deg"][0]) == 4
     objective = np.array(hist["test"]) < np.array(hist["test_objective"])  # the penalty adds to the MSE
     assert objective.all() and summary["best_test_objective"] == pytest.approx(min(hist["test_objective"]))
+    assert hist["step"][int(np.argmin(hist["test_objective"]))] == summary["best_step"]
+    assert summary["best_test_mse"] == pytest.approx(hist["test"][hist["step"].index(summary["best_step"])])
     best = torch.load(tmp_path / "best.pt", weights_only=True)["metadata"]
     assert best["test_objective"] == pytest.approx(summary["best_test_objective"])
     assert best["train_config"]["fixed_point_weight"] == 0.5
 
 
-@pytest.mark.parametrize("bad", [dict(fixed_point_weight=-1.0), dict(fixed_point_scale_deg=0.0),
-                                 dict(fixed_point_batch=0), dict(fixed_point_weight=0.1, fixed_point_batch=300)])
+def test_penalty_reaches_the_weights_and_leaves_the_mode(dataset):  # noqa: F811
+    from pixelai.data import load_dataset
+    from pixelai.training import _fixed_point_loss
+
+    data = load_dataset(dataset)
+    angles, images = torch.as_tensor(data["angles"][:6]), torch.as_tensor(data["images"][:6])
+    model = ConvDecoder(angles.min(0).values.numpy() - 0.1, angles.max(0).values.numpy() + 0.1, dropout=0.3).train()
+    cfg = TrainConfig(fixed_point_weight=1.0)
+    pen, delta = _fixed_point_loss(model, angles, images, cfg)
+    assert model.training and delta.shape == (6, 4)
+    pen.backward()
+    assert sum(float(p.grad.abs().sum()) for p in model.parameters() if p.grad is not None) > 0
+    again, _ = _fixed_point_loss(model, angles, images, cfg)  # eval mode inside: dropout does not enter
+    assert again.item() == pytest.approx(pen.item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("bad", [dict(fixed_point_weight=-1.0), dict(fixed_point_weight=float("inf")),
+                                 dict(fixed_point_scale_deg=0.0), dict(fixed_point_scale_deg=float("inf")),
+                                 dict(fixed_point_blur=float("nan")), dict(fixed_point_batch=0),
+                                 dict(fixed_point_batch=8.5), dict(fixed_point_weight=0.1, fixed_point_batch=300)])
 def test_bad_fixed_point_settings_are_refused(bad):
     with pytest.raises(ValueError, match="fixed_point"):
         TrainConfig(**bad)
+
+
+def test_fixed_point_shift_script_recovers_a_known_displacement(monkeypatch, tmp_path):
+    from pathlib import Path
+
+    from pixelai.constants import NAO_GAUSSIAN_MEAN
+    from pixelai.conv_decoder import SHIPPED_CHECKPOINT, ConvDecoder
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fixed_point_shift import core_shifts, main
+
+    model = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT)
+    cores = torch.tensor([NAO_GAUSSIAN_MEAN], dtype=torch.float32)
+    # deg, small: at this pose ShoulderRoll and ElbowYaw move the image almost alike, and the
+    # linearisation holds to 10 % only within about 0.05 deg
+    shift = torch.tensor([[0.03, -0.021, 0.039, -0.03]])
+    with torch.no_grad():
+        views = model(cores + torch.deg2rad(shift)).numpy()  # its fixed point lies at q + shift
+    got = core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), views, 0.0)
+    np.testing.assert_allclose(got, shift.numpy(), rtol=0.15, atol=0)
+    with torch.no_grad():  # the view at q itself: no shift
+        exact = model(cores).numpy()
+    assert np.abs(core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), exact, 2.0)).max() < 1e-3
+    np.savez(tmp_path / "trials.npz", cores=cores.numpy(), core_images=views)
+    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--blur", "0",
+                   "--out", str(tmp_path / "shift.json")])
+    np.testing.assert_allclose(list(report["checkpoints"][str(SHIPPED_CHECKPOINT)].values()),
+                               np.abs(got[0]), atol=6e-4)  # rounded to 1e-3 deg
+    assert json.loads((tmp_path / "shift.json").read_text()) == report
+    with pytest.raises(SystemExit):
+        main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path / "none")])
