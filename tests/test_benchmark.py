@@ -311,17 +311,19 @@ def test_workers_take_the_longest_chunks_first():
                                                           ("action", 1, 0), ("perception", 3, 0), ("perception", 1, 0)]
 
 
-# Measured on this reduced run with the shipped decoder (stage 5, test MSE 0.000836), 2-core CPU,
+# Measured on this reduced run with the shipped decoder (stage 6, test MSE 0.000712), 2-core CPU,
 # one thread, each action trial with its own noise stream and the decoder's perception blur of
-# 2 px: decoder perception mean MAE 0.92 / 0.92 deg (L1 / L2;
-# 0.86 / 0.86 without the blur), action success 6/6 and 6/6 with the default trust window (with one
+# 2 px: decoder perception mean MAE 0.89 / 1.26 deg (L1 / L2; 60 steps are short for level 2
+# here, where the full run's level 2 improved on stage 5's), action success 6/6 and 6/6. Stage 5
+# gave mean MAE 0.92 / 0.92 deg (0.86 / 0.86 without the blur), action success 6/6 and 6/6 with the default trust window (with one
 # noise stream per chunk the same; without the window 6/6 and 5/6; with the paper's action error
 # x - g(mu): 6/6 and 2/6; 250 steps are short for level 2); silhouette perception 0.83 / 0.83 deg,
 # action success 6/6 and 4/6 (paper's: 6/6 and 2/6). The full run (50 x 10 trials, README,
-# results/s11_full and results/s11_perception_blur2) measured mean MAE 1.26 / 1.54 (decoder) and
-# 0.94 / 1.87 (silhouette), action success 89.2 / 85.4 % (decoder) and 97.8 / 94.6 %
-# (silhouette): the thresholds add a margin (one trial for the action) to the reduced run's values.
-PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.1, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
+# results/s11_full and results/s11_perception_blur2) measured mean MAE 1.26 / 1.54 (decoder stage 5;
+# stage 6, results/s14_width1_lowcov_full: 1.00 / 1.30) and 0.94 / 1.87 (silhouette), action success
+# 89.2 / 85.4 % (decoder stage 5; stage 6: 90.2 / 86.4 %) and 97.8 / 94.6 % (silhouette): the
+# thresholds add a margin (one trial for the action) to the reduced run's values.
+PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.45, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
 ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.65, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.5}
 
 
