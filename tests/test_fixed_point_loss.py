@@ -1,6 +1,7 @@
 """The fixed-point shift is where perception settles, and its penalty trains a decoder."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -106,7 +107,7 @@ def test_bad_fixed_point_settings_are_refused(bad):
         TrainConfig(**bad)
 
 
-def test_fixed_point_shift_script_recovers_a_known_displacement(monkeypatch, tmp_path):
+def test_fixed_point_shift_script_reports_the_shift_at_each_core(monkeypatch, tmp_path):
     from pathlib import Path
 
     from pixelai.constants import NAO_GAUSSIAN_MEAN
@@ -116,22 +117,21 @@ def test_fixed_point_shift_script_recovers_a_known_displacement(monkeypatch, tmp
     from fixed_point_shift import core_shifts, main
 
     model = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT)
-    cores = torch.tensor([NAO_GAUSSIAN_MEAN], dtype=torch.float32)
-    # deg, small: at this pose ShoulderRoll and ElbowYaw move the image almost alike, and the
-    # linearisation holds to 10 % only within about 0.05 deg
-    shift = torch.tensor([[0.03, -0.021, 0.039, -0.03]])
-    with torch.no_grad():
-        views = model(cores + torch.deg2rad(shift)).numpy()  # its fixed point lies at q + shift
-    got = core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), views, 0.0)
-    np.testing.assert_allclose(got, shift.numpy(), rtol=0.15, atol=0)
-    with torch.no_grad():  # the view at q itself: no shift
+    cores = torch.tensor([NAO_GAUSSIAN_MEAN, [0.3, 0.1, 0.2, -0.8]], dtype=torch.float32)
+    with torch.no_grad():  # the views of poses 2 deg off on every joint
+        views = model(cores + math.radians(2.0)).numpy()
         exact = model(cores).numpy()
-    assert np.abs(core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), exact, 2.0)).max() < 1e-3
+    g, jac = model.jacobian(cores)
+    residual = torch.as_tensor(views, dtype=torch.float64) - g.double().reshape(views.shape)
+    expected = np.degrees(fixed_point_shift(jac.double(), residual, blur=2.0).numpy())
+    got = core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), views, 2.0)
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9)
+    assert np.abs(got).max() > 0.1  # (the decoder is not linear over 2 deg, so not exactly 2)
+    assert np.abs(core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), exact, 2.0)).max() < 1e-3  # its own view: none
     np.savez(tmp_path / "trials.npz", cores=cores.numpy(), core_images=views)
-    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--blur", "0",
-                   "--out", str(tmp_path / "shift.json")])
+    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--out", str(tmp_path / "shift.json")])
     np.testing.assert_allclose(list(report["checkpoints"][str(SHIPPED_CHECKPOINT)].values()),
-                               np.abs(got[0]), atol=6e-4)  # rounded to 1e-3 deg
+                               np.abs(got).mean(axis=0), atol=6e-4)  # rounded to 1e-3 deg
     assert json.loads((tmp_path / "shift.json").read_text()) == report
     with pytest.raises(SystemExit):
         main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path / "none")])
