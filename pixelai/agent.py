@@ -104,6 +104,13 @@ class ActiveInferenceAgent:
     the world's, which B smooths away, weigh less. The fixed point x = rho is the same. With
     the decoder, 2 px raised success on the tuning trials and cut the steps, but left the full
     benchmark's success as it was (README), so 0 (off) is the default.
+    action_blur_when_still (with action_blur; steps, 0: off): each trial acts on the unblurred error
+    until it has sent no command (every joint under min_command) for this many steps in a row,
+    then on the blurred one to the end. A trial that the unblurred error has brought to the goal
+    stays there (x = rho is both errors' fixed point); one it has left still short of the goal, at
+    a pose where the model's Jacobian sees no way down (J^T (x - rho) = 0 with x != rho: a J that
+    places an edge a pixel off, a silhouette that no longer overlaps the goal's), gets the blurred
+    error's wider, smoother pull from there. The trial's trust window restarts at the switch.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
@@ -111,7 +118,8 @@ class ActiveInferenceAgent:
     def __init__(self, model, params: InferenceParams, *, gradient_space: str | None = None,
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
                  max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
-                 action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0):
+                 action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0,
+                 action_blur_when_still: int = 0, action_limit_tol: float = 0.0):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -140,6 +148,20 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected action_blur >= 0 (pixels); got {action_blur!r}")
         if action_blur and action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error='goal'; got action_error={action_error!r}")
+        if isinstance(action_blur_when_still, bool) or not isinstance(action_blur_when_still, int) \
+                or action_blur_when_still < 0:
+            raise ValueError(f"Expected action_blur_when_still an int >= 0 (steps); got {action_blur_when_still!r}")
+        if action_blur_when_still and not action_blur:
+            raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur={action_blur!r}")
+        self.action_blur_when_still = action_blur_when_still
+        if isinstance(action_limit_tol, bool) or not isinstance(action_limit_tol, (int, float)) \
+                or not (math.isfinite(action_limit_tol) and action_limit_tol >= 0):
+            raise ValueError(f"Expected action_limit_tol >= 0 (rad); got {action_limit_tol!r}")
+        if action_limit_tol and (method != "newton" or action_error != "goal" or not clamp_to_limits):
+            raise ValueError("Expected action_limit_tol only with method='newton', action_error='goal' and "
+                             f"clamp_to_limits; got method={method!r}, action_error={action_error!r}, "
+                             f"clamp_to_limits={clamp_to_limits!r}")
+        self.action_limit_tol = float(action_limit_tol)
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window
@@ -186,6 +208,8 @@ class ActiveInferenceAgent:
         self._ridge = torch.full((batch,), self.action_ridge, dtype=mu0.dtype, device=mu0.device)
         self._window_error = torch.full((batch,), math.nan, dtype=mu0.dtype, device=mu0.device)
         self._window_fall = torch.zeros(batch, dtype=mu0.dtype, device=mu0.device)
+        self._blurred = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
+        self._still = torch.zeros(batch, dtype=torch.long, device=mu0.device)
         self.messages = []
         self.steps = 0
 
@@ -228,9 +252,15 @@ class ActiveInferenceAgent:
                 e_rho = error_to_goal(x, goal) if goal is not None and self.action_error == "goal" else None
                 jac_rho, rho_weight = jac, e_rho  # the action's Jacobian, and its backward pass's weight
                 if self._blur is not None and e_rho is not None:
-                    e_rho = self._blur(e_rho)
+                    sharp, e_rho = e_rho, self._blur(e_rho)
                     rho_weight = self._blur(e_rho) if reuse or self.method != "newton" else None
                     jac_rho = None if jac is None else self._blur.jacobian(jac, x.shape[1:])
+                    if self.action_blur_when_still:
+                        blurred = live(self._blurred)
+                        at = blurred[:, None, None, None]
+                        e_rho = torch.where(at, e_rho, sharp)
+                        rho_weight = None if rho_weight is None else torch.where(at, rho_weight, sharp)
+                        jac_rho = None if jac is None else torch.where(blurred[:, None, None], jac_rho, jac)
                 more = e_rho is not None  # a third product on the same graph follows
                 trust = bool(self.action_trust_window) and e_rho is not None
                 ridge = self._trust_ridge(rows, mean_squared(e_rho)) if trust else self.action_ridge
@@ -240,12 +270,15 @@ class ActiveInferenceAgent:
                                                                   retain_graph=with_attractor or more))
                         pull = solve_metric(jac, attractor_term(g, leaf, goal, 1.0, 1.0, retain_graph=more)) \
                             if with_attractor else None
-                        drive = None if e_rho is None else solve_metric(
-                            jac_rho, perception_term(g, leaf, rho_weight, 1.0), ridge=ridge)
+                        grad_rho = None if e_rho is None else perception_term(g, leaf, rho_weight, 1.0)
                     else:
                         shift = metric_solve(jac, e_v)
                         pull = metric_solve(jac, goal - g) if with_attractor else None
-                        drive = None if e_rho is None else metric_solve(jac_rho, e_rho, ridge=ridge)
+                        grad_rho = None if e_rho is None else \
+                            (jac_rho.transpose(1, 2) @ e_rho.flatten(1).unsqueeze(2)).squeeze(2)
+                    drive = None if e_rho is None else solve_metric(jac_rho, grad_rho, ridge=ridge)
+                    if drive is not None and self.action_limit_tol:
+                        drive = self._hold_at_limits(mu, drive, jac_rho, grad_rho, ridge)
                     term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
                     attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
                     act = term if drive is None else drive.clamp(-self.max_step, self.max_step) / sigma[:, None]
@@ -273,6 +306,8 @@ class ActiveInferenceAgent:
                 new_mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
                 new_a = torch.where(bad[:, None], torch.zeros_like(new_a), new_a)
             self._store(rows, new_mu, new_a, sigma, adapted, bad)
+            if self.action_blur_when_still and e_rho is not None:
+                self._count_still(rows, gate_command(new_a, p.dt, p.min_command))
             if trust:
                 sent = gate_command(new_a, p.dt, p.min_command) * p.dt
                 self._put(self._window_fall, rows, live(self._window_fall) + predicted_error_reduction(jac_rho, e_rho, sent))
@@ -283,6 +318,36 @@ class ActiveInferenceAgent:
         action = gate_command(self.a, p.dt, p.min_command)
         return AgentStep(mu=self.mu.clone(), action=action, visual_error=visual_error, goal_error=goal_error,
                          failed=self.failed.clone())
+
+    def _hold_at_limits(self, mu, drive, jac, grad, ridge) -> torch.Tensor:
+        """The action's Newton displacement (b, n) with the joints that it would push past a limit
+        their belief is within action_limit_tol of held out of the solve (one active-set pass)."""
+        lower, upper = self._bounds
+        # the command is -drive (action_derivative): drive > 0 lowers the joint, drive < 0 raises it
+        held = ((mu <= lower + self.action_limit_tol) & (drive > 0)) | ((mu >= upper - self.action_limit_tol) & (drive < 0))
+        if not bool(held.any()):
+            return drive
+        free = (~held).to(drive.dtype)
+        return solve_metric(jac * free[:, None, :], grad * free, ridge=ridge)
+
+    def _count_still(self, rows, sent: torch.Tensor) -> None:
+        """Count each live trial's steps in a row with no command sent (sent (b, n)); a trial still
+        for action_blur_when_still steps acts on the blurred error from its next step on, and its
+        trust window restarts (the window would mix the two errors)."""
+        ids = torch.arange(self._still.shape[0], device=sent.device) if rows is None else rows
+        still = torch.where((sent == 0).all(dim=1), self._still[ids] + 1, torch.zeros_like(self._still[ids]))
+        self._still[ids] = still
+        switch = ids[(still >= self.action_blur_when_still) & ~self._blurred[ids]]
+        self._blurred[switch] = True
+        self._window_error[switch] = math.nan
+
+    @property
+    def blurred(self) -> torch.Tensor:
+        """(B,) bool: the trials that act on the blurred error (all of them with action_blur and
+        action_blur_when_still 0; with action_blur_when_still, those that have been still that long)."""
+        if not self.action_blur_when_still:
+            return torch.full_like(self._blurred, bool(self.action_blur))
+        return self._blurred.clone()
 
     def _trust_ridge(self, rows, err: torch.Tensor) -> torch.Tensor:
         """The live trials' action ridge for this step, judging the window that ends here (see
@@ -323,7 +388,7 @@ class ActiveInferenceAgent:
             raise RuntimeError("Expected reset(mu0) before keep(); got keep() on an agent that was never reset")
         rows = torch.as_tensor(rows, dtype=torch.long, device=self.mu.device)
         for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed", "_jac", "_jac_at", "_ridge", "_window_error",
-                     "_window_fall"):
+                     "_window_fall", "_blurred", "_still"):
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, value[rows])

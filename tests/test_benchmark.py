@@ -94,6 +94,16 @@ def test_config_is_validated():
         with pytest.raises(ValueError, match="action_blur >= 0"):
             BenchmarkConfig(action_blur=bad)
     assert BenchmarkConfig().action_blur == 0.0 and BenchmarkConfig(action_blur=2).to_json()["action_blur"] == 2.0
+    with pytest.raises(ValueError, match="action_blur_when_still only with action_blur > 0"):
+        BenchmarkConfig(action_blur_when_still=20)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="action_blur_when_still an int >= 0"):
+            BenchmarkConfig(action_blur=8.0, action_blur_when_still=bad)
+    for bad in (-1e-3, float("inf"), True):
+        with pytest.raises(ValueError, match="action_limit_tol >= 0"):
+            BenchmarkConfig(action_limit_tol=bad)
+    with pytest.raises(ValueError, match="action_limit_tol only with method 'newton' and action_error 'goal'"):
+        BenchmarkConfig(action_error="prediction", action_limit_tol=1e-3)
     with pytest.raises(ValueError, match="noise_streams 'trial' or 'chunk'"):
         BenchmarkConfig(noise_streams="frame")
     with pytest.raises(ValueError, match="patience an int >= 1"):
@@ -121,8 +131,8 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
 
     cfg = BenchmarkConfig(action_trust_window=0, noise_streams="chunk", perception_blur=0)  # what runs before had
     old = cfg.to_json()
-    for key in ("action_ridge", "action_trust_window", "action_blur", "noise_streams", "action_patience",
-                "action_stall_window", "action_stall_tol", "perception_blur"):
+    for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_limit_tol",
+                "noise_streams", "action_patience", "action_stall_window", "action_stall_tol", "perception_blur"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values

@@ -1,5 +1,6 @@
 """Active inference: the agent and the closed loop on toy models and an integrator world."""
 
+import dataclasses
 
 import numpy as np
 import pytest
@@ -486,6 +487,102 @@ def test_action_blur_descends_the_blurred_error(method):
     else:
         act = model.A.T @ (b @ (b @ e))
     torch.testing.assert_close(agent.a[0], -params.dt ** 2 / params.sigma_v * act, rtol=1e-6, atol=1e-15)
+
+
+def _newton_action(jac, e):
+    h = jac.T @ jac
+    return torch.linalg.solve(h + torch.diag(1e-3 * torch.diagonal(h)), jac.T @ e)
+
+
+def test_action_blur_when_still_starts_unblurred_and_switches_each_trial_once_still():
+    """action_blur 1.5 with action_blur_when_still 3: a trial acts on the unblurred error (Newton
+    on J) until it has sent no command for 3 steps in a row, then on the blurred one (Newton on
+    BJ); each trial switches on its own, and the switch is kept through keep()."""
+    from pixelai.image_blur import GaussianBlur
+
+    model = LinearModel(image_shape=(6, 8))
+    params = InferenceParams(sigma_v=1.0, k=1.0, beta=0.0, dt=0.1, min_command=0.0)
+    q0 = torch.zeros(2, 2, dtype=torch.float64)
+    offset = torch.tensor([[0.01, 0.03], [0.02, -0.04]], dtype=torch.float64)
+    goal = model(q0 - offset).detach()
+    agent = ActiveInferenceAgent(model, params, method="newton", action_error="goal", action_blur=1.5,
+                                 action_blur_when_still=3)
+    agent.reset(q0, goal=goal)
+    b = GaussianBlur(1.5)(torch.eye(48, dtype=torch.float64).reshape(48, 1, 6, 8)).reshape(48, 48).T
+    e = offset @ model.A.T  # (2, 48): x - rho where the arm is at q0
+    seen = torch.cat([goal[:1], model(q0[1:]).detach()])  # trial 0 sees its goal: no command, still
+    agent.step(seen)
+    torch.testing.assert_close(agent.a[1], -params.dt ** 2 * _newton_action(model.A, e[1]), rtol=1e-6, atol=1e-15)
+    for _ in range(2):
+        agent.step(seen)
+    assert agent.blurred.tolist() == [True, False] and agent.a[0].abs().max() == 0
+    sigma = agent.sigma_v[0].item()
+    agent.step(model(q0).detach())  # trial 0 now off its goal: the blurred Newton displacement
+    torch.testing.assert_close(agent.a[0], -params.dt ** 2 / sigma * _newton_action(b @ model.A, b @ e[0]),
+                               rtol=1e-6, atol=1e-15)
+    agent.keep([1, 0])
+    assert agent.blurred.tolist() == [False, True]
+
+
+def test_action_blur_when_still_frees_a_blob_that_does_not_overlap_its_goal():
+    """The blob 10 px from its goal: the unblurred error gives no pull, so the arm is still; after
+    action_blur_when_still steps it acts on the blurred error and reaches the goal."""
+    params = dataclasses.replace(BLOB_PARAMS, min_command=1e-4)  # the unblurred pull is not 0, but far below this
+    agent = ActiveInferenceAgent(BlobModel(), params, method="newton", action_error="goal", action_blur=4.0,
+                                 action_blur_when_still=20)
+    q0, goal = np.array([0.0, 0.0]), np.array([0.2, 0.0])
+    log = run_closed_loop(agent, [IntegratorWorld(BlobModel())], q0, goal, 600,
+                          mu0=torch.zeros(1, 2, dtype=torch.float64))
+    assert np.abs(log.q[20, 0] - q0).max() < 1e-6  # still while unblurred
+    np.testing.assert_allclose(log.q[-1, 0], [0.2, 0.0], atol=1e-3)
+    assert log.goal_image_error[-1, 0] < 1e-6 and agent.blurred.tolist() == [True]
+
+
+@pytest.mark.parametrize("side", ["lower", "upper"])
+def test_action_limit_tol_holds_a_joint_pushed_past_its_limit_out_of_the_newton_solve(side):
+    """LShoulderRoll's belief at a limit, the goal past it: without action_limit_tol the Newton
+    displacement moves both joints (the roll's part the world would not execute); with it the roll
+    is held (no command) and LShoulderPitch takes the one-joint Newton displacement. A goal back
+    inside the limit is not held."""
+    model = LinearModel(image_shape=(6, 8))
+    params = InferenceParams(sigma_v=1.0, k=1.0, beta=0.0, dt=0.1, min_command=0.0)
+    limit = -0.314159 if side == "lower" else 1.32645
+    out = -1.0 if side == "lower" else 1.0  # the direction past the limit
+    q0 = torch.tensor([[0.1, limit]], dtype=torch.float64)
+
+    def first_action(offset, tol):
+        agent = ActiveInferenceAgent(model, params, method="newton", action_error="goal", action_limit_tol=tol)
+        agent.reset(q0, goal=model(q0 + offset).detach())  # the goal is where q0 + offset is seen
+        agent.step(model(q0).detach())
+        return agent.a[0] / params.dt  # a velocity: a dt is the displacement sent
+
+    past = torch.tensor([[0.02, 0.03 * out]], dtype=torch.float64)
+    e = -(past[0] @ model.A.T)  # x - rho
+    free = first_action(past, 0.0)
+    assert free[1] * out > 0  # the plain Newton step would push the roll past its limit
+    held = first_action(past, 1e-3)
+    a0 = model.A[:, :1]
+    pitch_only = torch.linalg.solve(a0.T @ a0 * (1 + 1e-3), a0.T @ e)
+    torch.testing.assert_close(held, torch.stack([-params.dt * pitch_only[0], held.new_zeros(())]),
+                               rtol=1e-5, atol=1e-12)
+    inside = torch.tensor([[0.02, -0.03 * out]], dtype=torch.float64)
+    torch.testing.assert_close(first_action(inside, 1e-3), first_action(inside, 0.0))
+
+
+@pytest.mark.parametrize("kw", [dict(action_limit_tol=-1e-3), dict(action_limit_tol=float("nan")),
+                                dict(action_limit_tol=True), dict(action_limit_tol=1e-3, method="gradient"),
+                                dict(action_limit_tol=1e-3, clamp_to_limits=False)])
+def test_action_limit_tol_is_validated(kw):
+    with pytest.raises(ValueError, match="action_limit_tol"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})
+
+
+@pytest.mark.parametrize("kw", [dict(action_blur_when_still=-1), dict(action_blur_when_still=2.5),
+                                dict(action_blur_when_still=True), dict(action_blur_when_still=5, action_blur=0.0)])
+def test_action_blur_when_still_is_validated(kw):
+    with pytest.raises(ValueError, match="action_blur_when_still"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", "action_blur": 2.0,
+                                                       **kw})
 
 
 @pytest.mark.parametrize("kw", [dict(action_blur=-1.0), dict(action_blur=float("nan")), dict(action_blur=True),
