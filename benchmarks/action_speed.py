@@ -78,7 +78,9 @@ def main(argv=None):
                                                        action_error="prediction")),
             "newton_goal_batched_stop": timed(lambda: run(slice(None), newton, method="newton", action_error="goal",
                                                           action_trust_window=default.action_trust_window,
-                                                          action_blur=default.action_blur)),
+                                                          action_blur=default.action_blur,
+                                                          action_blur_when_still=default.action_blur_when_still,
+                                                          action_limit_tol=default.action_limit_tol)),
         }
     report = {"model": args.model, "level": args.level, "trials": len(starts), "steps": args.steps,
               "seed": args.seed, "commit": git_commit(), "machine": platform.platform(),

@@ -119,7 +119,7 @@ class ActiveInferenceAgent:
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
                  max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
                  action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0,
-                 action_blur_when_still: int = 0, action_limit_tol: float = 0.0):
+                 action_blur_when_still: int = 0, action_blur_above: float = 0.0, action_limit_tol: float = 0.0):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -154,6 +154,13 @@ class ActiveInferenceAgent:
         if action_blur_when_still and not action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur={action_blur!r}")
         self.action_blur_when_still = action_blur_when_still
+        if isinstance(action_blur_above, bool) or not isinstance(action_blur_above, (int, float)) \
+                or not (math.isfinite(action_blur_above) and action_blur_above >= 0):
+            raise ValueError(f"Expected action_blur_above >= 0 (mean squared error); got {action_blur_above!r}")
+        if action_blur_above and not action_blur_when_still:
+            raise ValueError("Expected action_blur_above only with action_blur_when_still > 0; got "
+                             f"action_blur_when_still={action_blur_when_still!r}")
+        self.action_blur_above = float(action_blur_above)
         if isinstance(action_limit_tol, bool) or not isinstance(action_limit_tol, (int, float)) \
                 or not (math.isfinite(action_limit_tol) and action_limit_tol >= 0):
             raise ValueError(f"Expected action_limit_tol >= 0 (rad); got {action_limit_tol!r}")
@@ -307,7 +314,7 @@ class ActiveInferenceAgent:
                 new_a = torch.where(bad[:, None], torch.zeros_like(new_a), new_a)
             self._store(rows, new_mu, new_a, sigma, adapted, bad)
             if self.action_blur_when_still and e_rho is not None:
-                self._count_still(rows, gate_command(new_a, p.dt, p.min_command))
+                self._count_still(rows, gate_command(new_a, p.dt, p.min_command), mean_squared(sharp))
             if trust:
                 sent = gate_command(new_a, p.dt, p.min_command) * p.dt
                 self._put(self._window_fall, rows, live(self._window_fall) + predicted_error_reduction(jac_rho, e_rho, sent))
@@ -330,14 +337,15 @@ class ActiveInferenceAgent:
         free = (~held).to(drive.dtype)
         return solve_metric(jac * free[:, None, :], grad * free, ridge=ridge)
 
-    def _count_still(self, rows, sent: torch.Tensor) -> None:
+    def _count_still(self, rows, sent: torch.Tensor, err: torch.Tensor) -> None:
         """Count each live trial's steps in a row with no command sent (sent (b, n)); a trial still
-        for action_blur_when_still steps acts on the blurred error from its next step on, and its
-        trust window restarts (the window would mix the two errors)."""
+        for action_blur_when_still steps whose unblurred error to the goal err (b,) is at least
+        action_blur_above acts on the blurred error from its next step on, and its trust window
+        restarts (the window would mix the two errors)."""
         ids = torch.arange(self._still.shape[0], device=sent.device) if rows is None else rows
         still = torch.where((sent == 0).all(dim=1), self._still[ids] + 1, torch.zeros_like(self._still[ids]))
         self._still[ids] = still
-        switch = ids[(still >= self.action_blur_when_still) & ~self._blurred[ids]]
+        switch = ids[(still >= self.action_blur_when_still) & (err >= self.action_blur_above) & ~self._blurred[ids]]
         self._blurred[switch] = True
         self._window_error[switch] = math.nan
 

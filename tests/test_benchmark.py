@@ -93,7 +93,18 @@ def test_config_is_validated():
     for bad in (-1.0, float("nan"), True):
         with pytest.raises(ValueError, match="action_blur >= 0"):
             BenchmarkConfig(action_blur=bad)
-    assert BenchmarkConfig().action_blur == 0.0 and BenchmarkConfig(action_blur=2).to_json()["action_blur"] == 2.0
+    assert BenchmarkConfig(action_blur=2).to_json()["action_blur"] == 2.0
+    # the defaults, recorded resolved: the action blur off, the hold at limits with newton and goal only
+    default = BenchmarkConfig()
+    assert (default.action_blur, default.action_blur_when_still, default.action_blur_above) == (0.0, 0, 0.0)
+    assert default.action_limit_tol == 0.002
+    assert BenchmarkConfig(method="gradient").action_limit_tol == BenchmarkConfig(action_error="prediction").to_json()[
+        "action_limit_tol"] == 0.0
+    with pytest.raises(ValueError, match="action_blur_above only with action_blur_when_still > 0"):
+        BenchmarkConfig(action_blur=8.0, action_blur_above=4e-4)
+    for bad in (-1e-4, float("nan"), True):
+        with pytest.raises(ValueError, match="action_blur_above >= 0"):
+            BenchmarkConfig(action_blur=8.0, action_blur_when_still=20, action_blur_above=bad)
     with pytest.raises(ValueError, match="action_blur_when_still only with action_blur > 0"):
         BenchmarkConfig(action_blur_when_still=20)
     for bad in (-1, 2.5, True):
@@ -129,10 +140,12 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    cfg = BenchmarkConfig(action_trust_window=0, noise_streams="chunk", perception_blur=0)  # what runs before had
+    off = dict(action_trust_window=0, action_limit_tol=0)
+    cfg = BenchmarkConfig(**off, noise_streams="chunk", perception_blur=0)  # what runs before had
     old = cfg.to_json()
-    for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_limit_tol",
-                "noise_streams", "action_patience", "action_stall_window", "action_stall_tol", "perception_blur"):
+    for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_blur_above",
+                "action_limit_tol", "noise_streams", "action_patience", "action_stall_window", "action_stall_tol",
+                "perception_blur"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
@@ -141,14 +154,16 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(action_trust_window=10))
     with pytest.raises(ValueError, match="same configuration"):
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, action_blur=2.0))
+        _check_config(tmp_path, BenchmarkConfig(**{**off, "action_blur": 2.0}, noise_streams="chunk", perception_blur=0))
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig(**{**off, "action_limit_tol": 0.002}, noise_streams="chunk",
+                                                perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):  # they drew one noise stream per chunk
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="trial"))
+        _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="trial", perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):  # their perception had no blur
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="chunk"))
+        _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="chunk"))
     with pytest.raises(ValueError, match="same configuration"):  # they stopped by the still rule alone
-        _check_config(tmp_path, BenchmarkConfig(action_trust_window=0, noise_streams="chunk", perception_blur=0,
-                                                action_stall_window=100))
+        _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="chunk", perception_blur=0, action_stall_window=100))
 
 
 def test_chunks_recorded_before_a_curve_existed_still_merge(tmp_path):
@@ -310,6 +325,34 @@ def test_workers_give_the_same_chunks(reduced_run, tmp_path):
     assert len(list((tmp_path / "chunks").glob("*.npz"))) == 4  # 2 tasks x 2 chunks of level 1
     with pytest.raises(ValueError, match="workers"):
         run_benchmark(tmp_path, sub, show_progress=False, workers=0)
+
+
+def test_action_on_cores_repeats_the_benchmarks_trials(reduced_run, monkeypatch):
+    """experiments/action_on_cores.py with the run's settings gives the run's own results for a core's
+    tests (each trial has its own noise stream); a changed setting is recorded and bad input is refused."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from action_on_cores import parse_settings, run_cores
+
+    from pixelai.benchmark.trials import TrialSet
+
+    out, cfg, _ = reduced_run
+    trials = TrialSet.load(out / "trials.npz")
+    report = run_cores(trials, [1], 2, "silhouette", {}, {"action_steps": cfg.action_steps})
+    chunk = np.load(out / "chunks" / "silhouette_action_L2_000.npz")
+    rows = np.flatnonzero(chunk["target"] == 1)
+    expected = np.degrees(np.abs(chunk["q"][rows] - chunk["truth"][rows])).max(axis=1)
+    np.testing.assert_allclose(report["cores"][1]["max_error_deg"], np.round(expected, 2), atol=0.011)
+    assert report["trials"] == 2 and report["settings"]["action_blur"] == cfg.action_blur
+    assert parse_settings(["action_blur=0", "action_blur_when_still=5"]) == {"action_blur": 0.0,
+                                                                              "action_blur_when_still": 5}
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        parse_settings(["perception_steps=3"])
+    with pytest.raises(SystemExit, match="as int"):
+        parse_settings(["action_patience=2.5"])
+    with pytest.raises(SystemExit, match="cores in 0..2"):
+        run_cores(trials, [3], 2, "silhouette", {}, {})
 
 
 def test_workers_take_the_longest_chunks_first():

@@ -44,14 +44,17 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "every this many steps to how well the observed error to the goal fell against the "
                          "model's prediction (see ActiveInferenceAgent); 0: off (default: 10 with newton and "
                          "goal, else 0)")
-    ap.add_argument("--action-blur", type=float, default=None,
+    ap.add_argument("--action-blur", type=float, default=0.0,
                     help="action with --action-error goal: the std (pixels) of the Gaussian low-pass through "
-                         "which the action sees its error to the goal once still (see --action-blur-when-still "
-                         "and ActiveInferenceAgent); 0: off (default: 8 with newton and goal, else 0)")
-    ap.add_argument("--action-blur-when-still", type=int, default=None,
+                         "which the action sees its error to the goal (see ActiveInferenceAgent); 0: off "
+                         "(default: %(default)s)")
+    ap.add_argument("--action-blur-when-still", type=int, default=0,
                     help="with --action-blur: a trial acts on the unblurred error until it has sent no command for "
-                         "this many steps in a row, then on the blurred one; 0: blurred throughout (default: 20 "
-                         "with newton and goal, else 0)")
+                         "this many steps in a row, then on the blurred one (see ActiveInferenceAgent); 0: "
+                         "blurred throughout (default: %(default)s)")
+    ap.add_argument("--action-blur-above", type=float, default=0.0,
+                    help="with --action-blur-when-still: only a still trial whose observed error to the goal (mean "
+                         "squared, unblurred) is above this switches (default: %(default)s)")
     ap.add_argument("--action-limit-tol", type=float, default=None,
                     help="action with --method newton and --action-error goal: hold out of the action's Newton "
                          "solve each joint within this (rad) of a joint limit that it would push past it (see "
@@ -126,7 +129,7 @@ def config_from_args(args):
                            chunk=args.chunk, device=args.device, jacobian_tol=args.jacobian_tol,
                            action_error=args.action_error, action_ridge=args.action_ridge,
                            action_trust_window=args.action_trust_window, action_blur=args.action_blur,
-                           action_blur_when_still=args.action_blur_when_still,
+                           action_blur_when_still=args.action_blur_when_still, action_blur_above=args.action_blur_above,
                            action_limit_tol=args.action_limit_tol,
                            perception_blur=blur, action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,

@@ -37,8 +37,7 @@ from .trials import TrialConfig, load_or_build
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
 DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0}  # pixels, per model; the tuning set and the full benchmark (README)
-# the action with method "newton" and action_error "goal": blurred (px) once still (steps); held at limits (rad)
-DEFAULT_ACTION_BLUR, DEFAULT_BLUR_WHEN_STILL, DEFAULT_LIMIT_TOL = 8.0, 20, 0.002  # measured: README
+DEFAULT_LIMIT_TOL = 0.002  # rad, the action's hold at joint limits with method "newton" and action_error "goal" (README)
 
 
 @dataclass(frozen=True)
@@ -55,13 +54,16 @@ class BenchmarkConfig:
     action_trust_window: steps between the action ridge's adaptations to the gain ratio (method
     "newton", action_error "goal", ActiveInferenceAgent); 0: off; None (default): 10 with method
     "newton" and action_error "goal", else 0 (the value is recorded resolved).
-    action_blur, action_blur_when_still, action_limit_tol (method "newton", action_error "goal",
-    ActiveInferenceAgent): the action acts on its error to the goal as it is until a trial has sent
-    no command for action_blur_when_still steps in a row, then through a Gaussian low-pass of std
-    action_blur pixels (action_blur_when_still 0: blurred throughout; action_blur 0: never); its
-    Newton solve holds out each joint whose belief lies within action_limit_tol rad of a joint
-    limit and that it would push past it (0: off). None (default): 8 px, 20 steps and 0.002 rad
-    with method "newton" and action_error "goal", else off (recorded resolved; measured: README).
+    action_blur: the std (pixels) of the Gaussian low-pass through which the action sees its
+    error to the goal (action_error "goal", ActiveInferenceAgent); 0 (default): off (2 px gained on
+    the tuning set, not on the full benchmark: README). action_blur_when_still (steps) and
+    action_blur_above (mean squared error): with action_blur, a trial acts on the unblurred error
+    until it has sent no command for that many steps in a row with its error above that, then on
+    the blurred one (ActiveInferenceAgent); 0 (default): blurred throughout.
+    action_limit_tol: the action's Newton solve holds out each joint whose belief lies within this
+    (rad) of a joint limit and that it would push past it (method "newton", action_error "goal",
+    ActiveInferenceAgent); None (default): 0.002 with method "newton" and action_error "goal",
+    else 0 (off; recorded resolved).
     perception_blur: the std (pixels) of the Gaussian low-pass through which each model's
     perception sees its prediction error (pixelai.perceive's error_blur): a float for every model,
     or (model, pixels) pairs; None (default): DEFAULT_PERCEPTION_BLUR, 2 px for the decoder and
@@ -91,8 +93,9 @@ class BenchmarkConfig:
     action_error: str = "goal"
     action_ridge: float = 0.0
     action_trust_window: int | None = None
-    action_blur: float | None = None
-    action_blur_when_still: int | None = None
+    action_blur: float = 0.0
+    action_blur_when_still: int = 0
+    action_blur_above: float = 0.0
     action_limit_tol: float | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     action_patience: int = 30
@@ -130,11 +133,6 @@ class BenchmarkConfig:
         if self.action_trust_window and (self.method != "newton" or self.action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
-        if self.action_blur is None:
-            object.__setattr__(self, "action_blur", DEFAULT_ACTION_BLUR if newton_goal else 0.0)
-        if self.action_blur_when_still is None:
-            still = DEFAULT_BLUR_WHEN_STILL if newton_goal and self.action_blur else 0
-            object.__setattr__(self, "action_blur_when_still", still)
         if self.action_limit_tol is None:
             object.__setattr__(self, "action_limit_tol", DEFAULT_LIMIT_TOL if newton_goal else 0.0)
         if isinstance(self.action_blur, bool) or not isinstance(self.action_blur, (int, float)) \
@@ -150,6 +148,13 @@ class BenchmarkConfig:
         if self.action_blur_when_still and not self.action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur_when_still="
                              f"{self.action_blur_when_still} with action_blur {self.action_blur}")
+        if isinstance(self.action_blur_above, bool) or not isinstance(self.action_blur_above, (int, float)) \
+                or not (math.isfinite(self.action_blur_above) and self.action_blur_above >= 0):
+            raise ValueError(f"Expected action_blur_above >= 0 (mean squared error); got {self.action_blur_above!r}")
+        object.__setattr__(self, "action_blur_above", float(self.action_blur_above))
+        if self.action_blur_above and not self.action_blur_when_still:
+            raise ValueError(f"Expected action_blur_above only with action_blur_when_still > 0; got action_blur_above="
+                             f"{self.action_blur_above} with action_blur_when_still {self.action_blur_when_still}")
         if isinstance(self.action_limit_tol, bool) or not isinstance(self.action_limit_tol, (int, float)) \
                 or not (math.isfinite(self.action_limit_tol) and self.action_limit_tol >= 0):
             raise ValueError(f"Expected action_limit_tol >= 0 (rad); got {self.action_limit_tol!r}")
@@ -211,7 +216,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0,
+ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0, "action_blur_above": 0.0,
                   "action_limit_tol": 0.0,
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
@@ -261,7 +266,8 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
                          action_trust_window=cfg.action_trust_window, action_blur=cfg.action_blur,
-                         action_blur_when_still=cfg.action_blur_when_still, action_limit_tol=cfg.action_limit_tol,
+                         action_blur_when_still=cfg.action_blur_when_still, action_blur_above=cfg.action_blur_above,
+                         action_limit_tol=cfg.action_limit_tol,
                          patience=cfg.action_patience, stall_window=cfg.action_stall_window,
                          stall_tol=cfg.action_stall_tol, noise_seed=_noise_seed(cfg, level, chunk, rows))
     res["seconds"] = time.perf_counter() - t0
