@@ -111,6 +111,17 @@ class ActiveInferenceAgent:
     a pose where the model's Jacobian sees no way down (J^T (x - rho) = 0 with x != rho: a J that
     places an edge a pixel off, a silhouette that no longer overlaps the goal's), gets the blurred
     error's wider, smoother pull from there. The trial's trust window restarts at the switch.
+    action_blur_above (with action_blur_when_still; mean squared error): only a still trial whose
+    unblurred error to the goal is at least this switches. Measured on the benchmark, a trial
+    that has converged also goes still, and the blurred Newton step there (B J is weaker and
+    worse conditioned than J) can run away on the camera noise (README); 0: every still trial.
+    action_limit_tol (newton with action_error "goal"; rad, 0: off): a joint whose belief lies
+    within this of a joint limit (the belief is clamped to the limits) and that the action's Newton
+    displacement would push past it is held out of the solve: its column of J and its gradient
+    are zeroed and the system solved again, so it gets no command and the other joints the Newton
+    displacement of the problem without it (one active-set pass). Without the hold, the world
+    drops the pinned joint's part of the displacement and executes the rest, which was solved
+    as if that joint moved.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """

@@ -335,14 +335,15 @@ def test_action_on_cores_repeats_the_benchmarks_trials(reduced_run, monkeypatch)
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
     from action_on_cores import parse_settings, run_cores
 
+    from pixelai.benchmark.run import load_results
     from pixelai.benchmark.trials import TrialSet
 
     out, cfg, _ = reduced_run
     trials = TrialSet.load(out / "trials.npz")
     report = run_cores(trials, [1], 2, "silhouette", {}, {"action_steps": cfg.action_steps})
-    chunk = np.load(out / "chunks" / "silhouette_action_L2_000.npz")
-    rows = np.flatnonzero(chunk["target"] == 1)
-    expected = np.degrees(np.abs(chunk["q"][rows] - chunk["truth"][rows])).max(axis=1)
+    run = load_results(out, "silhouette", "action", 2)
+    rows = np.flatnonzero(run["target"] == 1)
+    expected = np.degrees(np.abs(run["q"][rows] - run["truth"][rows])).max(axis=1)
     np.testing.assert_allclose(report["cores"][1]["max_error_deg"], np.round(expected, 2), atol=0.011)
     assert report["trials"] == 2 and report["settings"]["action_blur"] == cfg.action_blur
     assert parse_settings(["action_blur=0", "action_blur_when_still=5"]) == {"action_blur": 0.0,
