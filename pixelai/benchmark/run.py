@@ -40,6 +40,13 @@ DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0}  # pixels, per model; the tuning set 
 DEFAULT_LIMIT_TOL = 0.002  # rad, the action's hold at joint limits with method "newton" and action_error "goal" (README)
 
 
+def _nonnegative(value, name: str, unit: str) -> float:
+    """value as a float if it is a finite real >= 0 (not a bool); else ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"Expected {name} >= 0 ({unit}); got {value!r}")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     """What to run. Defaults: the paper's full benchmark (50 cores x 10 tests x 3 levels).
@@ -135,10 +142,9 @@ class BenchmarkConfig:
                              f"method {self.method!r}, action_error {self.action_error!r}")
         if self.action_limit_tol is None:
             object.__setattr__(self, "action_limit_tol", DEFAULT_LIMIT_TOL if newton_goal else 0.0)
-        if isinstance(self.action_blur, bool) or not isinstance(self.action_blur, (int, float)) \
-                or not (math.isfinite(self.action_blur) and self.action_blur >= 0):
-            raise ValueError(f"Expected action_blur >= 0 (pixels); got {self.action_blur!r}")
-        object.__setattr__(self, "action_blur", float(self.action_blur))
+        for name, unit in (("action_blur", "pixels"), ("action_blur_above", "mean squared error"),
+                           ("action_limit_tol", "rad")):
+            object.__setattr__(self, name, _nonnegative(getattr(self, name), name, unit))
         if self.action_blur and self.action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
                              f"with action_error {self.action_error!r}")
@@ -148,18 +154,10 @@ class BenchmarkConfig:
         if self.action_blur_when_still and not self.action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur_when_still="
                              f"{self.action_blur_when_still} with action_blur {self.action_blur}")
-        if isinstance(self.action_blur_above, bool) or not isinstance(self.action_blur_above, (int, float)) \
-                or not (math.isfinite(self.action_blur_above) and self.action_blur_above >= 0):
-            raise ValueError(f"Expected action_blur_above >= 0 (mean squared error); got {self.action_blur_above!r}")
-        object.__setattr__(self, "action_blur_above", float(self.action_blur_above))
         if self.action_blur_above and not self.action_blur_when_still:
             raise ValueError(f"Expected action_blur_above only with action_blur_when_still > 0; got action_blur_above="
                              f"{self.action_blur_above} with action_blur_when_still {self.action_blur_when_still}")
-        if isinstance(self.action_limit_tol, bool) or not isinstance(self.action_limit_tol, (int, float)) \
-                or not (math.isfinite(self.action_limit_tol) and self.action_limit_tol >= 0):
-            raise ValueError(f"Expected action_limit_tol >= 0 (rad); got {self.action_limit_tol!r}")
-        object.__setattr__(self, "action_limit_tol", float(self.action_limit_tol))
-        if self.action_limit_tol and (self.method != "newton" or self.action_error != "goal"):
+        if self.action_limit_tol and not newton_goal:
             raise ValueError("Expected action_limit_tol only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
         ActionStop(0, patience=self.action_patience, stall_window=self.action_stall_window,
