@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, attractor_term, belief_derivative,
-                          clip_action, euler_step, error_to_goal, gate_command, jacobian_forward, mean_squared,
-                          metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
+                          clip_action, euler_step, error_to_goal, gate_command, jacobian_forward, jacobian_gradient,
+                          mean_squared, metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
 from .inference_params import InferenceParams
@@ -292,8 +292,7 @@ class ActiveInferenceAgent:
                     else:
                         shift = metric_solve(jac, e_v)
                         pull = metric_solve(jac, goal - g) if with_attractor else None
-                        grad_rho = None if e_rho is None else \
-                            (jac_rho.transpose(1, 2) @ e_rho.flatten(1).unsqueeze(2)).squeeze(2)
+                        grad_rho = None if e_rho is None else jacobian_gradient(jac_rho, e_rho)
                     drive = None if e_rho is None else solve_metric(jac_rho, grad_rho, ridge=ridge)
                     if drive is not None and self.action_limit_tol:
                         drive = self._hold_at_limits(mu, drive, jac_rho, grad_rho, ridge)

@@ -177,8 +177,12 @@ def metric_solve(jac: torch.Tensor, residual: torch.Tensor, *, damping=1e-3, rid
     Under the Laplace approximation J^T Sigma_v^-1 J is the precision of q(z); its inverse turns
     a gradient J^T r into a displacement in radians, the same in every direction.
     """
-    grad = (jac.transpose(1, 2) @ residual.flatten(1).unsqueeze(2)).squeeze(2)
-    return solve_metric(jac, grad, damping=damping, ridge=ridge)
+    return solve_metric(jac, jacobian_gradient(jac, residual), damping=damping, ridge=ridge)
+
+
+def jacobian_gradient(jac: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+    """J^T r (B, n), for J (B, P, n) and r (B, ...) with P values."""
+    return (jac.transpose(1, 2) @ residual.flatten(1).unsqueeze(2)).squeeze(2)
 
 
 def solve_metric(jac: torch.Tensor, grad: torch.Tensor, *, damping=1e-3, ridge=0.0) -> torch.Tensor:
