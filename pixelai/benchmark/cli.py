@@ -54,7 +54,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "blurred throughout (default: %(default)s)")
     ap.add_argument("--action-blur-above", type=float, default=0.0,
                     help="with --action-blur-when-still: only a still trial whose observed error to the goal (mean "
-                         "squared, unblurred) is above this switches (default: %(default)s)")
+                         "squared, unblurred) is at least this switches (default: %(default)s)")
     ap.add_argument("--action-limit-tol", type=float, default=None,
                     help="action with --method newton and --action-error goal: hold out of the action's Newton "
                          "solve each joint within this (rad) of a joint limit that it would push past it (see "
