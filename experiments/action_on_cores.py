@@ -33,7 +33,7 @@ from pixelai.benchmark.trials import TrialSet  # noqa: E402
 from pixelai.registry import load_forward_model  # noqa: E402
 
 SETTABLE = {"action_steps": int, "action_blur": float, "action_blur_when_still": int, "action_blur_above": float,
-            "action_limit_tol": float,
+            "action_limit_tol": float, "efference_copy": lambda v: {"true": True, "false": False}[v.lower()],
             "action_ridge": float, "action_trust_window": int, "action_patience": int, "action_stall_window": int,
             "action_stall_tol": float, "jacobian_tol": float, "method": str, "action_error": str}
 
@@ -47,8 +47,9 @@ def parse_settings(items: list[str]) -> dict:
             raise SystemExit(f"Expected --set KEY=VALUE with KEY among {sorted(SETTABLE)}; got {item!r}")
         try:
             out[key] = SETTABLE[key](value)
-        except ValueError:
-            raise SystemExit(f"Expected {key} as {SETTABLE[key].__name__}; got {value!r}") from None
+        except (ValueError, KeyError):
+            kind = getattr(SETTABLE[key], "__name__", "bool (true or false)")
+            raise SystemExit(f"Expected {key} as {kind}; got {value!r}") from None
     return out
 
 

@@ -122,6 +122,11 @@ class ActiveInferenceAgent:
     displacement of the problem without it (one active-set pass). Without the hold, the world
     drops the pinned joint's part of the displacement and executes the rest, which was solved
     as if that joint moved.
+    efference_copy (an extension): the belief also moves by the velocity command the step sends,
+    mu += dt (mu_dot + a_sent): the paper's first-order belief dynamics, mu_dot[0] = mu[1] + ...,
+    with mu[1] the agent's own command (the paper's experiments set mu[1] = 0). The world executes
+    the command, so the belief follows the arm as it moves instead of lagging behind it, and the
+    Jacobian of the action is taken near the arm's pose. False (default): the paper.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
@@ -130,7 +135,8 @@ class ActiveInferenceAgent:
                  clamp_to_limits: bool = True, method: str = "gradient", jacobian_tol: float = 0.0,
                  max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
                  action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0,
-                 action_blur_when_still: int = 0, action_blur_above: float = 0.0, action_limit_tol: float = 0.0):
+                 action_blur_when_still: int = 0, action_blur_above: float = 0.0, action_limit_tol: float = 0.0,
+                 efference_copy: bool = False):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -180,6 +186,9 @@ class ActiveInferenceAgent:
                              f"clamp_to_limits; got method={method!r}, action_error={action_error!r}, "
                              f"clamp_to_limits={clamp_to_limits!r}")
         self.action_limit_tol = float(action_limit_tol)
+        if not isinstance(efference_copy, bool):
+            raise ValueError(f"Expected efference_copy a bool; got {efference_copy!r}")
+        self.efference_copy = efference_copy
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window
@@ -310,6 +319,8 @@ class ActiveInferenceAgent:
             new_mu = euler_step(mu, belief_derivative(term, attr, p.k), p.dt)
             a_dot = action_derivative(act, p.dt, gate_command(a, p.dt, p.min_command), p.action_damping)
             new_a = clip_action(euler_step(a, a_dot, p.dt), p.action_clip, p.dt)
+            if self.efference_copy:
+                new_mu = new_mu + gate_command(new_a, p.dt, p.min_command) * p.dt
             bad_mu = ~torch.isfinite(new_mu).all(dim=1)
             bad = bad_mu | ~torch.isfinite(new_a).all(dim=1)
             if self._bounds is not None:

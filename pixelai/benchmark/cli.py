@@ -59,6 +59,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="action with --method newton and --action-error goal: hold out of the action's Newton "
                          "solve each joint within this (rad) of a joint limit that it would push past it (see "
                          "ActiveInferenceAgent); 0: off (default: 0.002 with newton and goal, else 0)")
+    ap.add_argument("--efference-copy", choices=("on", "off"), default=None,
+                    help="action: the belief also moves by the velocity command sent (the paper's first-order "
+                         "belief dynamics, mu' = the command; see ActiveInferenceAgent) (default: on with "
+                         "--method newton and --action-error goal, else off: the paper's mu' = 0)")
     ap.add_argument("--perception-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
                          "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "
@@ -131,6 +135,7 @@ def config_from_args(args):
                            action_trust_window=args.action_trust_window, action_blur=args.action_blur,
                            action_blur_when_still=args.action_blur_when_still, action_blur_above=args.action_blur_above,
                            action_limit_tol=args.action_limit_tol,
+                           efference_copy=None if args.efference_copy is None else args.efference_copy == "on",
                            perception_blur=blur, action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
                            noise_streams=args.noise_streams,

@@ -71,6 +71,9 @@ class BenchmarkConfig:
     (rad) of a joint limit and that it would push past it (method "newton", action_error "goal",
     ActiveInferenceAgent); None (default): 0.002 with method "newton" and action_error "goal",
     else 0 (off; recorded resolved).
+    efference_copy: the action's belief also moves by the velocity command it sends (the paper's
+    first-order belief dynamics with mu' = the command, ActiveInferenceAgent); None (default): on
+    with method "newton" and action_error "goal", else off (the paper's mu' = 0; recorded resolved).
     perception_blur: the std (pixels) of the Gaussian low-pass through which each model's
     perception sees its prediction error (pixelai.perceive's error_blur): a float for every model,
     or (model, pixels) pairs; None (default): DEFAULT_PERCEPTION_BLUR, 2 px for the decoder and
@@ -104,6 +107,7 @@ class BenchmarkConfig:
     action_blur_when_still: int = 0
     action_blur_above: float = 0.0
     action_limit_tol: float | None = None
+    efference_copy: bool | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     action_patience: int = 30
     action_stall_window: int = 0
@@ -142,6 +146,10 @@ class BenchmarkConfig:
                              f"method {self.method!r}, action_error {self.action_error!r}")
         if self.action_limit_tol is None:
             object.__setattr__(self, "action_limit_tol", DEFAULT_LIMIT_TOL if newton_goal else 0.0)
+        if self.efference_copy is None:
+            object.__setattr__(self, "efference_copy", newton_goal)
+        if not isinstance(self.efference_copy, bool):
+            raise ValueError(f"Expected efference_copy a bool (or None: the default); got {self.efference_copy!r}")
         for name, unit in (("action_blur", "pixels"), ("action_blur_above", "mean squared error"),
                            ("action_limit_tol", "rad")):
             object.__setattr__(self, name, _nonnegative(getattr(self, name), name, unit))
@@ -215,7 +223,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
 
 
 ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0, "action_blur_above": 0.0,
-                  "action_limit_tol": 0.0,
+                  "action_limit_tol": 0.0, "efference_copy": False,
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
@@ -265,7 +273,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
                          action_trust_window=cfg.action_trust_window, action_blur=cfg.action_blur,
                          action_blur_when_still=cfg.action_blur_when_still, action_blur_above=cfg.action_blur_above,
-                         action_limit_tol=cfg.action_limit_tol,
+                         action_limit_tol=cfg.action_limit_tol, efference_copy=cfg.efference_copy,
                          patience=cfg.action_patience, stall_window=cfg.action_stall_window,
                          stall_tol=cfg.action_stall_tol, noise_seed=_noise_seed(cfg, level, chunk, rows))
     res["seconds"] = time.perf_counter() - t0

@@ -57,11 +57,11 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                method: str = "gradient", jacobian_tol: float = 0.0, noise_seed=None,
                action_error: str = "prediction", action_ridge: float = 0.0, action_trust_window: int = 0,
                action_blur: float = 0.0, action_blur_when_still: int = 0, action_blur_above: float = 0.0,
-               action_limit_tol: float = 0.0, progress=None) -> dict:
+               action_limit_tol: float = 0.0, efference_copy: bool = False, progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
-    action_trust_window, action_blur, action_blur_when_still, action_blur_above, action_limit_tol: see
+    action_trust_window, action_blur, action_blur_when_still, action_blur_above, action_limit_tol, efference_copy: see
     ActiveInferenceAgent; patience, stall_window, stall_tol, min_steps: see stopping.ActionStop (with
     early_exit).
     noise_seed: an int restarts the world's pixel noise from it first, one stream for the
@@ -87,7 +87,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
     agent = ActiveInferenceAgent(model, params, method=method, jacobian_tol=jacobian_tol, action_error=action_error,
                                  action_ridge=action_ridge, action_trust_window=action_trust_window,
                                  action_blur=action_blur, action_blur_when_still=action_blur_when_still,
-                                 action_blur_above=action_blur_above, action_limit_tol=action_limit_tol)
+                                 action_blur_above=action_blur_above, action_limit_tol=action_limit_tol,
+                                 efference_copy=efference_copy)
     agent.reset(torch.as_tensor(q0, dtype=torch.float32, device=device),
                 goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device))
     q = np.asarray(q0, dtype=np.float64).copy()
