@@ -188,6 +188,9 @@ class ActiveInferenceAgent:
         self.action_limit_tol = float(action_limit_tol)
         if not isinstance(efference_copy, bool):
             raise ValueError(f"Expected efference_copy a bool; got {efference_copy!r}")
+        if efference_copy and action_error != "goal":
+            raise ValueError("Expected efference_copy only with action_error='goal' (the paper's action chases the "
+                             f"belief, which would then move with it); got action_error={action_error!r}")
         self.efference_copy = efference_copy
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None

@@ -115,6 +115,15 @@ def test_config_is_validated():
             BenchmarkConfig(action_limit_tol=bad)
     with pytest.raises(ValueError, match="action_limit_tol only with method 'newton' and action_error 'goal'"):
         BenchmarkConfig(action_error="prediction", action_limit_tol=1e-3)
+    # the efference copy, recorded resolved: on with newton and goal, off otherwise; only with goal
+    assert default.efference_copy is True and default.to_json()["efference_copy"] is True
+    assert BenchmarkConfig(method="gradient").efference_copy is False
+    assert BenchmarkConfig(action_error="prediction").efference_copy is False
+    assert BenchmarkConfig(efference_copy=False).efference_copy is False
+    with pytest.raises(ValueError, match="efference_copy a bool"):
+        BenchmarkConfig(efference_copy=1)
+    with pytest.raises(ValueError, match="efference_copy only with action_error 'goal'"):
+        BenchmarkConfig(action_error="prediction", efference_copy=True)
     with pytest.raises(ValueError, match="noise_streams 'trial' or 'chunk'"):
         BenchmarkConfig(noise_streams="frame")
     with pytest.raises(ValueError, match="patience an int >= 1"):
@@ -140,12 +149,12 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    off = dict(action_trust_window=0, action_limit_tol=0)
+    off = dict(action_trust_window=0, action_limit_tol=0, efference_copy=False)
     cfg = BenchmarkConfig(**off, noise_streams="chunk", perception_blur=0)  # what runs before had
     old = cfg.to_json()
     for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_blur_above",
-                "action_limit_tol", "noise_streams", "action_patience", "action_stall_window", "action_stall_tol",
-                "perception_blur"):
+                "action_limit_tol", "efference_copy", "noise_streams", "action_patience", "action_stall_window",
+                "action_stall_tol", "perception_blur"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
@@ -157,6 +166,9 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
         _check_config(tmp_path, BenchmarkConfig(**{**off, "action_blur": 2.0}, noise_streams="chunk", perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(**{**off, "action_limit_tol": 0.002}, noise_streams="chunk",
+                                                perception_blur=0))
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig(**{**off, "efference_copy": True}, noise_streams="chunk",
                                                 perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):  # they drew one noise stream per chunk
         _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="trial", perception_blur=0))
@@ -257,6 +269,9 @@ def test_model_options_from_the_command_line():
     cfg = config_from_args(ap.parse_args(["--perception-blur", "silhouette=1", "decoder=0"]))
     assert cfg.perception_blur == (("silhouette", 1.0),)
     assert config_from_args(ap.parse_args([])).perception_blur == (("decoder", 2.0),)
+    assert config_from_args(ap.parse_args([])).efference_copy is True
+    assert config_from_args(ap.parse_args(["--efference-copy", "off"])).efference_copy is False
+    assert config_from_args(ap.parse_args(["--method", "gradient"])).efference_copy is False
     for bad in (["2", "decoder=1"], ["decoder=x"], ["two"]):
         with pytest.raises(SystemExit, match="PIXELS"):
             config_from_args(ap.parse_args(["--perception-blur", *bad]))
@@ -352,6 +367,9 @@ def test_action_on_cores_repeats_the_benchmarks_trials(reduced_run, monkeypatch)
         parse_settings(["perception_steps=3"])
     with pytest.raises(SystemExit, match="as int"):
         parse_settings(["action_patience=2.5"])
+    assert parse_settings(["efference_copy=False"]) == {"efference_copy": False}
+    with pytest.raises(SystemExit, match="as bool"):
+        parse_settings(["efference_copy=0"])
     with pytest.raises(SystemExit, match="cores in 0..2"):
         run_cores(trials, [3], 2, "silhouette", {}, {})
 

@@ -8,7 +8,7 @@ import torch
 
 from pixelai import ActiveInferenceAgent, DivergenceError, ForwardModel, InferenceParams, run_closed_loop
 
-from .toy_models import TWO_JOINTS, LinearModel, PoisonModel
+from .toy_models import TWO_JOINTS, LinearModel, PoisonModel, SmoothModel
 
 
 class IntegratorWorld:
@@ -237,7 +237,6 @@ def test_jacobian_reuse_is_exact_for_a_linear_model():
 
 def test_jacobian_reuse_keeps_the_fixed_point_and_saves_jacobians(monkeypatch):
     import pixelai.agent
-    from .toy_models import SmoothModel
 
     q0, goal = np.array([[0.2, 0.1], [0.0, -0.1]]), np.array([[0.3, 0.25], [0.15, 0.05]])
     full, _ = _newton_run(SmoothModel(), SmoothModel(), 0.0, q0=q0, goal=goal)
@@ -589,4 +588,50 @@ def test_action_blur_when_still_is_validated(kw):
                                 dict(action_blur=2.0, action_error="prediction")])
 def test_action_blur_is_validated(kw):
     with pytest.raises(ValueError, match="action_blur"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})
+
+
+def test_efference_copy_moves_the_belief_by_the_command_sent():
+    """One step: the belief with efference_copy is the belief without it plus the command sent x dt
+    (the paper's mu_dot[0] = mu[1] + ..., with mu[1] the command); the commands are the same."""
+    model = LinearModel()
+    params = dataclasses.replace(PARAMS, sigma_v=0.05, beta=2.0, k=1e-3, action_damping=2.0, min_command=0.0)
+    q0 = torch.tensor([[0.2, 0.1], [0.0, -0.1]], dtype=torch.float64)
+    goal = model(torch.tensor([[0.25, 0.05], [0.0, -0.1]], dtype=torch.float64)).detach()
+
+    def one_step(efference_copy):
+        agent = ActiveInferenceAgent(model, params, method="newton", action_error="goal",
+                                     efference_copy=efference_copy)
+        agent.reset(q0, goal=goal)
+        return agent.step(model(q0).detach())
+
+    off, on = one_step(False), one_step(True)
+    torch.testing.assert_close(on.action, off.action)
+    assert on.action[0].abs().min() > 0 and on.action[1].abs().max() == 0  # trial 1 is at its goal
+    torch.testing.assert_close(on.mu, off.mu + on.action * params.dt)
+
+
+def test_efference_copy_dead_reckons_the_arm_when_perception_is_weak():
+    """Perception and attractor all but off (K and beta tiny): without efference_copy the belief
+    stays where it started while the arm moves to the goal; with it the belief moves as the arm
+    did (the integrator world executes what was sent), and the Jacobian is taken there."""
+    params = InferenceParams(sigma_v=0.05, beta=1e-9, k=1e-9, dt=0.05, action_damping=2.0)
+
+    def run(efference_copy):
+        agent = ActiveInferenceAgent(SmoothModel(), params, method="newton", action_error="goal",
+                                     efference_copy=efference_copy)
+        return run_closed_loop(agent, [IntegratorWorld(SmoothModel())], Q0, GOAL, 800,
+                               mu0=torch.as_tensor(Q0[None]))
+
+    off, on = run(False), run(True)
+    for log in (off, on):
+        np.testing.assert_allclose(log.q[-1, 0], GOAL, atol=2e-3)
+    np.testing.assert_allclose(off.mu[-1, 0], Q0, atol=1e-6)
+    np.testing.assert_allclose(on.mu - on.mu[0], on.q - on.q[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("kw", [dict(efference_copy=1), dict(efference_copy="on"),
+                                dict(efference_copy=True, action_error="prediction")])
+def test_efference_copy_is_validated(kw):
+    with pytest.raises(ValueError, match="efference_copy"):
         ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})

@@ -62,7 +62,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--efference-copy", choices=("on", "off"), default=None,
                     help="action: the belief also moves by the velocity command sent (the paper's first-order "
                          "belief dynamics, mu' = the command; see ActiveInferenceAgent) (default: on with "
-                         "--method newton and --action-error goal, else off: the paper's mu' = 0)")
+                         "--method newton and --action-error goal, else off: the paper's mu' = 0; only with "
+                         "--action-error goal)")
     ap.add_argument("--perception-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
                          "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "

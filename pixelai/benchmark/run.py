@@ -73,7 +73,8 @@ class BenchmarkConfig:
     else 0 (off; recorded resolved).
     efference_copy: the action's belief also moves by the velocity command it sends (the paper's
     first-order belief dynamics with mu' = the command, ActiveInferenceAgent); None (default): on
-    with method "newton" and action_error "goal", else off (the paper's mu' = 0; recorded resolved).
+    with method "newton" and action_error "goal", else off (the paper's mu' = 0; recorded resolved);
+    only with action_error "goal".
     perception_blur: the std (pixels) of the Gaussian low-pass through which each model's
     perception sees its prediction error (pixelai.perceive's error_blur): a float for every model,
     or (model, pixels) pairs; None (default): DEFAULT_PERCEPTION_BLUR, 2 px for the decoder and
@@ -150,6 +151,9 @@ class BenchmarkConfig:
             object.__setattr__(self, "efference_copy", newton_goal)
         if not isinstance(self.efference_copy, bool):
             raise ValueError(f"Expected efference_copy a bool (or None: the default); got {self.efference_copy!r}")
+        if self.efference_copy and self.action_error != "goal":
+            raise ValueError(f"Expected efference_copy only with action_error 'goal'; got action_error "
+                             f"{self.action_error!r}")
         for name, unit in (("action_blur", "pixels"), ("action_blur_above", "mean squared error"),
                            ("action_limit_tol", "rad")):
             object.__setattr__(self, name, _nonnegative(getattr(self, name), name, unit))
