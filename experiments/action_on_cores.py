@@ -32,8 +32,15 @@ from pixelai.benchmark.run import BenchmarkConfig, _run_chunk  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
 from pixelai.registry import load_forward_model  # noqa: E402
 
+def true_or_false(value: str) -> bool:
+    """"true" / "false" (any case) -> bool; ValueError otherwise."""
+    if value.lower() not in ("true", "false"):
+        raise ValueError(value)
+    return value.lower() == "true"
+
+
 SETTABLE = {"action_steps": int, "action_blur": float, "action_blur_when_still": int, "action_blur_above": float,
-            "action_limit_tol": float, "efference_copy": lambda v: {"true": True, "false": False}[v.lower()],
+            "action_limit_tol": float, "efference_copy": true_or_false,
             "action_ridge": float, "action_trust_window": int, "action_patience": int, "action_stall_window": int,
             "action_stall_tol": float, "jacobian_tol": float, "method": str, "action_error": str}
 
@@ -47,8 +54,8 @@ def parse_settings(items: list[str]) -> dict:
             raise SystemExit(f"Expected --set KEY=VALUE with KEY among {sorted(SETTABLE)}; got {item!r}")
         try:
             out[key] = SETTABLE[key](value)
-        except (ValueError, KeyError):
-            kind = getattr(SETTABLE[key], "__name__", "bool (true or false)")
+        except ValueError:
+            kind = "bool (true or false)" if SETTABLE[key] is true_or_false else SETTABLE[key].__name__
             raise SystemExit(f"Expected {key} as {kind}; got {value!r}") from None
     return out
 

@@ -287,7 +287,7 @@ def reduced_run(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("bench")
     cfg = BenchmarkConfig(models=("decoder", "silhouette"), levels=(1, 2), trials=TrialConfig(**REDUCED),
-                          perception_steps=60, action_steps=250, chunk=3)
+                          perception_steps=60, action_steps=400, chunk=3)
     return out, cfg, run_benchmark(out, cfg, show_progress=False)
 
 
@@ -395,8 +395,14 @@ def test_workers_take_the_longest_chunks_first():
 # stage 6, results/s14_width1_lowcov_full: 1.00 / 1.30) and 0.94 / 1.87 (silhouette), action success
 # 89.2 / 85.4 % (decoder stage 5; stage 6: 90.2 / 86.4 %) and 97.8 / 94.6 % (silhouette): the
 # thresholds add a margin (one trial for the action) to the reduced run's values.
+# With the efference copy (the default since commit d8ef228) the arm reaches its goal later (full
+# run, level 2: median 356 steps against 280), so the action runs 400 steps here: success 6/6 at
+# both levels for both models (median steps: decoder 164 / 380, silhouette 191 / 353); in 250
+# steps the decoder's level 2 had 2/6 (6/6 without the copy), the silhouette's 3/6 (4/6). The full
+# runs: 92.8 / 89.4 % (decoder, results/s16_decoder_efference) and 97.8 / 94.4 % (silhouette,
+# results/s16_silhouette_efference).
 PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.45, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
-ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.65, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.5}
+ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.8, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.8}
 
 
 @pytest.mark.parametrize("key", sorted(PERCEPTION_MAX_MAE))
