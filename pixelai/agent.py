@@ -126,9 +126,9 @@ class ActiveInferenceAgent:
     command the step sends, mu += dt (mu_dot + a_sent): the paper's first-order belief dynamics,
     mu_dot[0] = mu[1] + ..., with mu[1] the agent's own command (its experiments set mu[1] = 0).
     The belief no longer waits for the attractor and the image to carry it along the way the arm
-    is moving, so the action's Jacobian is taken further along that way, nearer the goal (on the
-    benchmark's level 2, the median distance of belief to goal after 100 steps fell from 10.7 to
-    2.6 deg; README). Not with the paper's action error: that action moves the arm toward the
+    is moving, so the action's Jacobian is taken further along that way, nearer the goal (in the
+    benchmark's first level-2 chunk, the median distance of belief to goal after 100 steps fell
+    from 10.7 to 2.6 deg; README). Not with the paper's action error: that action moves the arm toward the
     belief, which would then move away by the same command. False (default): the paper.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
