@@ -32,6 +32,7 @@ from pixelai.benchmark.run import BenchmarkConfig, _run_chunk  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
 from pixelai.registry import load_forward_model  # noqa: E402
 
+
 def true_or_false(value: str) -> bool:
     """"true" / "false" (any case) -> bool; ValueError otherwise."""
     if value.lower() not in ("true", "false"):

@@ -128,8 +128,8 @@ class ActiveInferenceAgent:
     The belief no longer waits for the attractor and the image to carry it along the way the arm
     is moving, so the action's Jacobian is taken further along that way, nearer the goal (in the
     benchmark's first level-2 chunk, the median distance of belief to goal after 100 steps fell
-    from 10.7 to 2.6 deg; README). Not with the paper's action error: that action moves the arm toward the
-    belief, which would then move away by the same command. False (default): the paper.
+    from 10.7 to 2.6 deg; README). Not with the paper's action error: that action moves the arm
+    toward the belief, which would then move away by the same command. False (default): the paper.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
