@@ -23,7 +23,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           mean_squared, metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
-from .inference_params import InferenceParams
+from .inference_params import InferenceParams, nonnegative
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
                          eval_mode, gradient_scale, joint_bounds)
 
@@ -163,9 +163,7 @@ class ActiveInferenceAgent:
                              f"method={method!r}, action_error={action_error!r}")
         if not (math.isfinite(action_trust_floor) and action_trust_floor > 0):
             raise ValueError(f"Expected action_trust_floor > 0; got {action_trust_floor}")
-        if isinstance(action_blur, bool) or not isinstance(action_blur, (int, float)) \
-                or not (math.isfinite(action_blur) and action_blur >= 0):
-            raise ValueError(f"Expected action_blur >= 0 (pixels); got {action_blur!r}")
+        action_blur = nonnegative(action_blur, "action_blur", "pixels")
         if action_blur and action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error='goal'; got action_error={action_error!r}")
         if isinstance(action_blur_when_still, bool) or not isinstance(action_blur_when_still, int) \
@@ -174,16 +172,12 @@ class ActiveInferenceAgent:
         if action_blur_when_still and not action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur={action_blur!r}")
         self.action_blur_when_still = action_blur_when_still
-        if isinstance(action_blur_above, bool) or not isinstance(action_blur_above, (int, float)) \
-                or not (math.isfinite(action_blur_above) and action_blur_above >= 0):
-            raise ValueError(f"Expected action_blur_above >= 0 (mean squared error); got {action_blur_above!r}")
+        action_blur_above = nonnegative(action_blur_above, "action_blur_above", "mean squared error")
         if action_blur_above and not action_blur_when_still:
             raise ValueError("Expected action_blur_above only with action_blur_when_still > 0; got "
                              f"action_blur_when_still={action_blur_when_still!r}")
         self.action_blur_above = float(action_blur_above)
-        if isinstance(action_limit_tol, bool) or not isinstance(action_limit_tol, (int, float)) \
-                or not (math.isfinite(action_limit_tol) and action_limit_tol >= 0):
-            raise ValueError(f"Expected action_limit_tol >= 0 (rad); got {action_limit_tol!r}")
+        action_limit_tol = nonnegative(action_limit_tol, "action_limit_tol", "rad")
         if action_limit_tol and (method != "newton" or action_error != "goal" or not clamp_to_limits):
             raise ValueError("Expected action_limit_tol only with method='newton', action_error='goal' and "
                              f"clamp_to_limits; got method={method!r}, action_error={action_error!r}, "

@@ -123,6 +123,13 @@ class InferenceParams:
         return replace(p, sigma_v=p.sigma_v * chain_factor, beta=p.beta / chain_factor, gradient_space="radians")
 
 
+def nonnegative(value, name: str, unit: str) -> float:
+    """value as a float if it is a finite real >= 0 (not a bool); else ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"Expected {name} >= 0 ({unit}); got {value!r}")
+    return float(value)
+
+
 def _check_task_level(task, level) -> None:
     if task not in TASKS:
         raise ValueError(f"Expected task in {TASKS}; got {task!r}")

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit
+from ..inference_params import nonnegative
 from ..registry import load_forward_model
 from .metrics import summarise_action, summarise_perception
 from .params import benchmark_params
@@ -38,13 +39,6 @@ TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
 DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0}  # pixels, per model; the tuning set and the full benchmark (README)
 DEFAULT_LIMIT_TOL = 0.002  # rad, the action's hold at joint limits with method "newton" and action_error "goal" (README)
-
-
-def _nonnegative(value, name: str, unit: str) -> float:
-    """value as a float if it is a finite real >= 0 (not a bool); else ValueError naming it."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"Expected {name} >= 0 ({unit}); got {value!r}")
-    return float(value)
 
 
 @dataclass(frozen=True)
@@ -156,7 +150,7 @@ class BenchmarkConfig:
                              f"{self.action_error!r}")
         for name, unit in (("action_blur", "pixels"), ("action_blur_above", "mean squared error"),
                            ("action_limit_tol", "rad")):
-            object.__setattr__(self, name, _nonnegative(getattr(self, name), name, unit))
+            object.__setattr__(self, name, nonnegative(getattr(self, name), name, unit))
         if self.action_blur and self.action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
                              f"with action_error {self.action_error!r}")
@@ -226,8 +220,8 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
-ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0, "action_blur_above": 0.0,
-                  "action_limit_tol": 0.0, "efference_copy": False,
+ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0,
+                  "action_blur_above": 0.0, "action_limit_tol": 0.0, "efference_copy": False,
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
