@@ -41,7 +41,7 @@ def true_or_false(value: str) -> bool:
 
 
 SETTABLE = {"action_steps": int, "action_blur": float, "action_blur_when_still": int, "action_blur_above": float,
-            "action_limit_tol": float, "efference_copy": true_or_false,
+            "action_limit_tol": float, "efference_copy": true_or_false, "action_reperceive": int,
             "action_ridge": float, "action_trust_window": int, "action_patience": int, "action_stall_window": int,
             "action_stall_tol": float, "jacobian_tol": float, "method": str, "action_error": str}
 

@@ -25,7 +25,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
 from .image_blur import GaussianBlur
 from .inference_params import InferenceParams, nonnegative
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
-                         eval_mode, gradient_scale, joint_bounds)
+                         eval_mode, gradient_scale, joint_bounds, perceive)
 
 
 @dataclass
@@ -48,6 +48,7 @@ class AgentStep:
 
 ACTION_ERRORS = ("prediction", "goal")
 TRUST_RIDGE_START, TRUST_RIDGE_MAX = 0.01, 1.0  # the action_trust_window ridge's first and largest value
+REPERCEIVE_STEPS = 100  # the most Newton steps of a reperceive_when_still re-estimate
 
 
 class ActiveInferenceAgent:
@@ -139,7 +140,7 @@ class ActiveInferenceAgent:
                  max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
                  action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0,
                  action_blur_when_still: int = 0, action_blur_above: float = 0.0, action_limit_tol: float = 0.0,
-                 efference_copy: bool = False):
+                 efference_copy: bool = False, reperceive_when_still: int = 0, reperceive_blur: float = 0.0):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -189,6 +190,11 @@ class ActiveInferenceAgent:
             raise ValueError("Expected efference_copy only with action_error='goal' (the paper's action chases the "
                              f"belief, which would then move with it); got action_error={action_error!r}")
         self.efference_copy = efference_copy
+        if isinstance(reperceive_when_still, bool) or not isinstance(reperceive_when_still, int) \
+                or reperceive_when_still < 0:
+            raise ValueError(f"Expected reperceive_when_still an int >= 0 (steps); got {reperceive_when_still!r}")
+        self.reperceive_when_still = reperceive_when_still
+        self.reperceive_blur = float(nonnegative(reperceive_blur, "reperceive_blur", "pixels"))
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window
@@ -252,6 +258,8 @@ class ActiveInferenceAgent:
         p, t = self.params, self.steps
         x_all = check_images(self.model, observation, self.mu, name="observation")
         batch = self.mu.shape[0]
+        if self.reperceive_when_still:
+            self._reperceive(x_all)
         rows = None if not bool(self.failed.any()) else (~self.failed).nonzero().flatten()
 
         def live(v):
@@ -334,8 +342,9 @@ class ActiveInferenceAgent:
                 new_mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
                 new_a = torch.where(bad[:, None], torch.zeros_like(new_a), new_a)
             self._store(rows, new_mu, new_a, sigma, adapted, bad)
-            if self.action_blur_when_still and e_rho is not None:
-                self._count_still(rows, gate_command(new_a, p.dt, p.min_command), mean_squared(sharp))
+            if (self.action_blur_when_still and e_rho is not None) or self.reperceive_when_still:
+                self._count_still(rows, gate_command(new_a, p.dt, p.min_command),
+                                  mean_squared(sharp) if self.action_blur_when_still and e_rho is not None else None)
             if trust:
                 sent = gate_command(new_a, p.dt, p.min_command) * p.dt
                 self._put(self._window_fall, rows, live(self._window_fall) + predicted_error_reduction(jac_rho, e_rho, sent))
@@ -358,6 +367,20 @@ class ActiveInferenceAgent:
         free = (~held).to(drive.dtype)
         return solve_metric(jac * free[:, None, :], grad * free, ridge=ridge)
 
+    def _reperceive(self, x_all: torch.Tensor) -> None:
+        """The trials still for reperceive_when_still steps get their belief re-estimated from
+        this frame by perceptual inference alone (perceive, Newton, from their belief); their
+        count of still steps restarts."""
+        due = ((self._still >= self.reperceive_when_still) & ~self.failed).nonzero().flatten()
+        if due.numel() == 0:
+            return
+        res = perceive(self.model, x_all[due], self.mu[due], self.params, REPERCEIVE_STEPS, early_exit=True,
+                       method="newton", error_blur=self.reperceive_blur, clamp_to_limits=self.clamp_to_limits)
+        mu = self.mu.clone()
+        mu[due] = torch.where(res.failed[:, None], mu[due], res.mu.to(mu.dtype))
+        self.mu = mu
+        self._still[due] = 0
+
     def _count_still(self, rows, sent: torch.Tensor, err: torch.Tensor) -> None:
         """Count each live trial's steps in a row with no command sent (sent (b, n)); a trial still
         for action_blur_when_still steps whose unblurred error to the goal err (b,) is at least
@@ -366,6 +389,8 @@ class ActiveInferenceAgent:
         ids = torch.arange(self._still.shape[0], device=sent.device) if rows is None else rows
         still = torch.where((sent == 0).all(dim=1), self._still[ids] + 1, torch.zeros_like(self._still[ids]))
         self._still[ids] = still
+        if err is None:
+            return
         switch = ids[(still >= self.action_blur_when_still) & (err >= self.action_blur_above) & ~self._blurred[ids]]
         self._blurred[switch] = True
         self._window_error[switch] = math.nan

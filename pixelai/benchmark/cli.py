@@ -64,6 +64,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "belief dynamics, mu' = the command; see ActiveInferenceAgent) (default: on with "
                          "--method newton and --action-error goal, else off: the paper's mu' = 0; only with "
                          "--action-error goal)")
+    ap.add_argument("--action-reperceive", type=int, default=0, metavar="STEPS",
+                    help="action: a trial whose agent has sent no command for this many steps re-estimates its "
+                         "belief from the current frame by perception alone (Newton, with the model's perception "
+                         "blur; see ActiveInferenceAgent's reperceive_when_still); 0: off (default: %(default)s)")
     ap.add_argument("--perception-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
                          "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "
@@ -137,6 +141,7 @@ def config_from_args(args):
                            action_blur_when_still=args.action_blur_when_still, action_blur_above=args.action_blur_above,
                            action_limit_tol=args.action_limit_tol,
                            efference_copy=None if args.efference_copy is None else args.efference_copy == "on",
+                           action_reperceive=args.action_reperceive,
                            perception_blur=blur, action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
                            noise_streams=args.noise_streams,

@@ -103,6 +103,7 @@ class BenchmarkConfig:
     action_blur_above: float = 0.0
     action_limit_tol: float | None = None
     efference_copy: bool | None = None
+    action_reperceive: int = 0
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     action_patience: int = 30
     action_stall_window: int = 0
@@ -221,7 +222,7 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
 
 
 ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0,
-                  "action_blur_above": 0.0, "action_limit_tol": 0.0, "efference_copy": False,
+                  "action_blur_above": 0.0, "action_limit_tol": 0.0, "efference_copy": False, "action_reperceive": 0,
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
@@ -272,6 +273,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                          action_trust_window=cfg.action_trust_window, action_blur=cfg.action_blur,
                          action_blur_when_still=cfg.action_blur_when_still, action_blur_above=cfg.action_blur_above,
                          action_limit_tol=cfg.action_limit_tol, efference_copy=cfg.efference_copy,
+                         reperceive_when_still=cfg.action_reperceive, reperceive_blur=cfg.perception_blur_for(name),
                          patience=cfg.action_patience, stall_window=cfg.action_stall_window,
                          stall_tol=cfg.action_stall_tol, noise_seed=_noise_seed(cfg, level, chunk, rows))
     res["seconds"] = time.perf_counter() - t0

@@ -57,7 +57,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                method: str = "gradient", jacobian_tol: float = 0.0, noise_seed=None,
                action_error: str = "prediction", action_ridge: float = 0.0, action_trust_window: int = 0,
                action_blur: float = 0.0, action_blur_when_still: int = 0, action_blur_above: float = 0.0,
-               action_limit_tol: float = 0.0, efference_copy: bool = False, progress=None) -> dict:
+               action_limit_tol: float = 0.0, efference_copy: bool = False, reperceive_when_still: int = 0,
+               reperceive_blur: float = 0.0, progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
@@ -88,7 +89,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                                  action_ridge=action_ridge, action_trust_window=action_trust_window,
                                  action_blur=action_blur, action_blur_when_still=action_blur_when_still,
                                  action_blur_above=action_blur_above, action_limit_tol=action_limit_tol,
-                                 efference_copy=efference_copy)
+                                 efference_copy=efference_copy, reperceive_when_still=reperceive_when_still,
+                                 reperceive_blur=reperceive_blur)
     agent.reset(torch.as_tensor(q0, dtype=torch.float32, device=device),
                 goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device))
     q = np.asarray(q0, dtype=np.float64).copy()
