@@ -131,6 +131,14 @@ class ActiveInferenceAgent:
     benchmark's first level-2 chunk, the median distance of belief to goal after 100 steps fell
     from 10.7 to 2.6 deg; README). Not with the paper's action error: that action moves the arm
     toward the belief, which would then move away by the same command. False (default): the paper.
+    reperceive_when_still (steps, 0: off; an extension): a trial that has sent no command for this
+    many steps in a row has its belief re-estimated from the current frame by perceptual inference
+    alone (`perceive`, Newton, from its belief, at most REPERCEIVE_STEPS steps, through a Gaussian
+    low-pass of reperceive_blur pixels, 0: none), and its count of still steps restarts. In action the
+    belief moves mostly by the attractor and the efference copy, the perception gain K being small,
+    so it can end degrees from the arm; the action's Jacobian, taken there, then sees no way down
+    the error left (J^T (x - rho) = 0 with x != rho) and the arm stops short of the goal. Taken
+    at the arm's perceived pose the Jacobian does (README).
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """

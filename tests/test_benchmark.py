@@ -124,6 +124,17 @@ def test_config_is_validated():
         BenchmarkConfig(efference_copy=1)
     with pytest.raises(ValueError, match="efference_copy only with action_error 'goal'"):
         BenchmarkConfig(action_error="prediction", efference_copy=True)
+    # re-perception when still: an int of steps below the patience, so a still trial re-perceives before it stops
+    assert BenchmarkConfig(action_reperceive=20).to_json()["action_reperceive"] == 20
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="action_reperceive an int >= 0"):
+            BenchmarkConfig(action_reperceive=bad)
+    with pytest.raises(ValueError, match="action_reperceive below action_patience"):
+        BenchmarkConfig(action_reperceive=30)
+    assert BenchmarkConfig(action_reperceive=30, action_patience=40).action_reperceive == 30
+    assert default.action_reperceive == 20 and BenchmarkConfig(action_patience=12).action_reperceive == 8
+    assert BenchmarkConfig(method="gradient").action_reperceive == BenchmarkConfig(
+        action_error="prediction").to_json()["action_reperceive"] == 0
     with pytest.raises(ValueError, match="noise_streams 'trial' or 'chunk'"):
         BenchmarkConfig(noise_streams="frame")
     with pytest.raises(ValueError, match="patience an int >= 1"):
@@ -149,12 +160,12 @@ def test_config_is_validated():
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
-    off = dict(action_trust_window=0, action_limit_tol=0, efference_copy=False)
+    off = dict(action_trust_window=0, action_limit_tol=0, efference_copy=False, action_reperceive=0)
     cfg = BenchmarkConfig(**off, noise_streams="chunk", perception_blur=0)  # what runs before had
     old = cfg.to_json()
     for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_blur_above",
-                "action_limit_tol", "efference_copy", "noise_streams", "action_patience", "action_stall_window",
-                "action_stall_tol", "perception_blur"):
+                "action_limit_tol", "efference_copy", "action_reperceive", "noise_streams", "action_patience",
+                "action_stall_window", "action_stall_tol", "perception_blur"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
@@ -169,6 +180,9 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
                                                 perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):
         _check_config(tmp_path, BenchmarkConfig(**{**off, "efference_copy": True}, noise_streams="chunk",
+                                                perception_blur=0))
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig(**{**off, "action_reperceive": 20}, noise_streams="chunk",
                                                 perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):  # they drew one noise stream per chunk
         _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="trial", perception_blur=0))
@@ -272,6 +286,9 @@ def test_model_options_from_the_command_line():
     assert config_from_args(ap.parse_args([])).efference_copy is True
     assert config_from_args(ap.parse_args(["--efference-copy", "off"])).efference_copy is False
     assert config_from_args(ap.parse_args(["--method", "gradient"])).efference_copy is False
+    assert config_from_args(ap.parse_args(["--action-reperceive", "15"])).action_reperceive == 15
+    assert config_from_args(ap.parse_args([])).action_reperceive == 20
+    assert config_from_args(ap.parse_args(["--action-error", "prediction"])).action_reperceive == 0
     for bad in (["2", "decoder=1"], ["decoder=x"], ["two"]):
         with pytest.raises(SystemExit, match="PIXELS"):
             config_from_args(ap.parse_args(["--perception-blur", *bad]))
@@ -368,6 +385,7 @@ def test_action_on_cores_repeats_the_benchmarks_trials(reduced_run, monkeypatch)
     with pytest.raises(SystemExit, match="as int"):
         parse_settings(["action_patience=2.5"])
     assert parse_settings(["efference_copy=False"]) == {"efference_copy": False}
+    assert parse_settings(["action_reperceive=20"]) == {"action_reperceive": 20}
     with pytest.raises(SystemExit, match="as bool"):
         parse_settings(["efference_copy=0"])
     with pytest.raises(SystemExit, match="cores in 0..2"):

@@ -635,3 +635,39 @@ def test_efference_copy_dead_reckons_the_arm_when_perception_is_weak():
 def test_efference_copy_is_validated(kw):
     with pytest.raises(ValueError, match="efference_copy"):
         ActiveInferenceAgent(LinearModel(), PARAMS, **{"method": "newton", "action_error": "goal", **kw})
+
+
+def test_reperceive_when_still_re_estimates_a_still_trials_belief_only():
+    """Trial 0's arm is at its goal (no command is ever sent) but its belief starts 0.06 rad off,
+    and perception is all but off (K tiny): after reperceive_when_still steps still, its belief is
+    re-estimated from the frame by perception alone, to the arm's pose. Trial 1 moves toward its
+    goal all along and is left exactly as without the option."""
+    model = SmoothModel()
+    params = InferenceParams(sigma_v=0.05, beta=1e-9, k=1e-9, dt=0.05, action_damping=2.0, min_command=0.0)
+    q = torch.tensor([[0.2, 0.1], [0.2, 0.1]], dtype=torch.float64)
+    mu0 = q + torch.tensor([[0.06, -0.06], [0.0, 0.0]], dtype=torch.float64)
+    goal = model(torch.tensor([[0.2, 0.1], [0.4, 0.3]], dtype=torch.float64)).detach()
+    obs = model(q).detach()  # the arms are held where they are: only the beliefs matter here
+
+    def run(reperceive_when_still, steps):
+        agent = ActiveInferenceAgent(model, params, method="newton", action_error="goal",
+                                     reperceive_when_still=reperceive_when_still)
+        agent.reset(mu0, goal=goal)
+        for _ in range(steps):
+            out = agent.step(obs)
+        return out
+
+    before, after, plain = run(5, 5), run(5, 6), run(0, 6)
+    assert before.action[0].abs().max() == 0 and after.action[1].abs().min() > 0
+    torch.testing.assert_close(before.mu[0], mu0[0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(after.mu[0], q[0], atol=1e-4, rtol=0)
+    torch.testing.assert_close(after.mu[1], plain.mu[1])
+    torch.testing.assert_close(after.action, plain.action)
+
+
+@pytest.mark.parametrize("kw", [dict(reperceive_when_still=-1), dict(reperceive_when_still=2.0),
+                                dict(reperceive_when_still=True), dict(reperceive_blur=-1.0),
+                                dict(reperceive_blur=float("nan"))])
+def test_reperceive_when_still_is_validated(kw):
+    with pytest.raises(ValueError, match="reperceive"):
+        ActiveInferenceAgent(LinearModel(), PARAMS, **kw)

@@ -64,10 +64,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "belief dynamics, mu' = the command; see ActiveInferenceAgent) (default: on with "
                          "--method newton and --action-error goal, else off: the paper's mu' = 0; only with "
                          "--action-error goal)")
-    ap.add_argument("--action-reperceive", type=int, default=0, metavar="STEPS",
+    ap.add_argument("--action-reperceive", type=int, default=None, metavar="STEPS",
                     help="action: a trial whose agent has sent no command for this many steps re-estimates its "
                          "belief from the current frame by perception alone (Newton, with the model's perception "
-                         "blur; see ActiveInferenceAgent's reperceive_when_still); 0: off (default: %(default)s)")
+                         "blur; see ActiveInferenceAgent's reperceive_when_still); below --action-patience; 0: off "
+                         "(default: two thirds of --action-patience, 20 steps, with --method newton and "
+                         "--action-error goal, else 0)")
     ap.add_argument("--perception-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
                          "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "

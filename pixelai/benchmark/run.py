@@ -69,6 +69,11 @@ class BenchmarkConfig:
     first-order belief dynamics with mu' = the command, ActiveInferenceAgent); None (default): on
     with method "newton" and action_error "goal", else off (the paper's mu' = 0; recorded resolved);
     only with action_error "goal".
+    action_reperceive: a trial whose agent has sent no command for this many steps re-estimates its
+    belief from the current frame by perception alone, through the model's perception_blur
+    (ActiveInferenceAgent's reperceive_when_still); below action_patience, or the trial stops first;
+    None (default): two thirds of action_patience (20 steps with its default) with method "newton"
+    and action_error "goal", else 0 (off; recorded resolved).
     perception_blur: the std (pixels) of the Gaussian low-pass through which each model's
     perception sees its prediction error (pixelai.perceive's error_blur): a float for every model,
     or (model, pixels) pairs; None (default): DEFAULT_PERCEPTION_BLUR, 2 px for the decoder and
@@ -103,7 +108,7 @@ class BenchmarkConfig:
     action_blur_above: float = 0.0
     action_limit_tol: float | None = None
     efference_copy: bool | None = None
-    action_reperceive: int = 0
+    action_reperceive: int | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     action_patience: int = 30
     action_stall_window: int = 0
@@ -169,6 +174,14 @@ class BenchmarkConfig:
                              f"method {self.method!r}, action_error {self.action_error!r}")
         ActionStop(0, patience=self.action_patience, stall_window=self.action_stall_window,
                    stall_tol=self.action_stall_tol)  # validates them
+        if self.action_reperceive is None:
+            object.__setattr__(self, "action_reperceive", self.action_patience * 2 // 3 if newton_goal else 0)
+        if isinstance(self.action_reperceive, bool) or not isinstance(self.action_reperceive, int) \
+                or self.action_reperceive < 0:
+            raise ValueError(f"Expected action_reperceive an int >= 0 (steps); got {self.action_reperceive!r}")
+        if self.action_reperceive >= self.action_patience:
+            raise ValueError(f"Expected action_reperceive below action_patience ({self.action_patience} steps: a "
+                             f"trial still that long stops); got {self.action_reperceive}")
         if self.noise_streams not in ("trial", "chunk"):
             raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
         object.__setattr__(self, "perception_blur", self._resolve_perception_blur())
