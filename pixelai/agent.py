@@ -134,7 +134,7 @@ class ActiveInferenceAgent:
     reperceive_when_still (steps, 0: off; an extension): a trial that has sent no command for this
     many steps in a row has its belief re-estimated from the current frame by perceptual inference
     alone (`perceive`, Newton, from its belief, at most REPERCEIVE_STEPS steps, through a Gaussian
-    low-pass of reperceive_blur pixels, 0: none), and its count of still steps restarts. In action the
+    low-pass of reperceive_blur pixels, 0: none), and again after as many more still steps. In action the
     belief moves mostly by the attractor and the efference copy, the perception gain K being small,
     so it can end degrees from the arm; the action's Jacobian, taken there, then sees no way down
     the error left (J^T (x - rho) = 0 with x != rho) and the arm stops short of the goal. Taken
@@ -376,18 +376,21 @@ class ActiveInferenceAgent:
         return solve_metric(jac * free[:, None, :], grad * free, ridge=ridge)
 
     def _reperceive(self, x_all: torch.Tensor) -> None:
-        """The trials still for reperceive_when_still steps get their belief re-estimated from
-        this frame by perceptual inference alone (perceive, Newton, from their belief); their
-        count of still steps restarts."""
-        due = ((self._still >= self.reperceive_when_still) & ~self.failed).nonzero().flatten()
+        """The trials still for reperceive_when_still steps in a row (or a multiple of it) get
+        their belief re-estimated from this frame by perceptual inference alone (perceive, Newton,
+        from their belief). A trial whose re-estimate diverges keeps its belief."""
+        still = self._still
+        due = ((still > 0) & (still % self.reperceive_when_still == 0) & ~self.failed).nonzero().flatten()
         if due.numel() == 0:
             return
-        res = perceive(self.model, x_all[due], self.mu[due], self.params, REPERCEIVE_STEPS, early_exit=True,
-                       method="newton", error_blur=self.reperceive_blur, clamp_to_limits=self.clamp_to_limits)
+        try:
+            res = perceive(self.model, x_all[due], self.mu[due], self.params, REPERCEIVE_STEPS, early_exit=True,
+                           method="newton", error_blur=self.reperceive_blur, clamp_to_limits=self.clamp_to_limits)
+        except DivergenceError:  # a single trial's re-estimate diverged: it keeps its belief
+            return
         mu = self.mu.clone()
         mu[due] = torch.where(res.failed[:, None], mu[due], res.mu.to(mu.dtype))
         self.mu = mu
-        self._still[due] = 0
 
     def _count_still(self, rows, sent: torch.Tensor, err: torch.Tensor) -> None:
         """Count each live trial's steps in a row with no command sent (sent (b, n)); a trial still

@@ -418,7 +418,9 @@ def test_workers_take_the_longest_chunks_first():
 # both levels for both models (median steps: decoder 164 / 380, silhouette 191 / 353); in 250
 # steps the decoder's level 2 had 2/6 (6/6 without the copy), the silhouette's 3/6 (4/6). The full
 # runs: 92.8 / 89.4 % (decoder, results/s16_decoder_efference) and 97.8 / 94.4 % (silhouette,
-# results/s16_silhouette_efference).
+# results/s16_silhouette_efference). With the re-perception when still as well (the default since
+# commit 3b6c380) still 6/6 for all four; full runs 93.0 / 90.2 % (results/s17_decoder_reperceive)
+# and 97.8 / 94.6 % (results/s17_silhouette_reperceive).
 PERCEPTION_MAX_MAE = {("decoder", "1"): 1.1, ("decoder", "2"): 1.45, ("silhouette", "1"): 1.2, ("silhouette", "2"): 1.2}
 ACTION_MIN_SUCCESS = {("decoder", "1"): 0.8, ("decoder", "2"): 0.8, ("silhouette", "1"): 0.8, ("silhouette", "2"): 0.8}
 

@@ -665,6 +665,24 @@ def test_reperceive_when_still_re_estimates_a_still_trials_belief_only():
     torch.testing.assert_close(after.action, plain.action)
 
 
+def test_reperceive_when_still_keeps_the_belief_whose_re_estimate_diverges(monkeypatch):
+    import pixelai.agent
+
+    def diverge(*args, **kwargs):
+        raise DivergenceError("trial 0 diverged at step 3: the belief has NaN or inf")
+
+    monkeypatch.setattr(pixelai.agent, "perceive", diverge)
+    model = SmoothModel()
+    params = InferenceParams(sigma_v=0.05, beta=1e-9, k=1e-9, dt=0.05, min_command=0.0)
+    q, mu0 = torch.tensor([[0.2, 0.1]], dtype=torch.float64), torch.tensor([[0.26, 0.04]], dtype=torch.float64)
+    agent = ActiveInferenceAgent(model, params, method="newton", action_error="goal", reperceive_when_still=2)
+    agent.reset(mu0, goal=model(q).detach())
+    for _ in range(4):
+        out = agent.step(model(q).detach())
+    torch.testing.assert_close(out.mu, mu0, atol=1e-6, rtol=0)
+    assert not out.failed.any()
+
+
 @pytest.mark.parametrize("kw", [dict(reperceive_when_still=-1), dict(reperceive_when_still=2.0),
                                 dict(reperceive_when_still=True), dict(reperceive_blur=-1.0),
                                 dict(reperceive_blur=float("nan"))])
