@@ -396,7 +396,8 @@ class ActiveInferenceAgent:
         """Count each live trial's steps in a row with no command sent (sent (b, n)); a trial still
         for action_blur_when_still steps whose unblurred error to the goal err (b,) is at least
         action_blur_above acts on the blurred error from its next step on, and its trust window
-        restarts (the window would mix the two errors)."""
+        restarts (the window would mix the two errors). err None: count only (reperceive_when_still
+        without the blur switch)."""
         ids = torch.arange(self._still.shape[0], device=sent.device) if rows is None else rows
         still = torch.where((sent == 0).all(dim=1), self._still[ids] + 1, torch.zeros_like(self._still[ids]))
         self._still[ids] = still
