@@ -23,7 +23,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           mean_squared, metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
-from .inference_params import InferenceParams, nonnegative
+from .inference_params import InferenceParams, nonnegative, nonnegative_int
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
                          eval_mode, gradient_scale, joint_bounds, perceive)
 
@@ -165,8 +165,7 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected action_ridge only with method='newton'; got method={method!r}")
         if action_error not in ACTION_ERRORS:
             raise ValueError(f"Expected action_error in {ACTION_ERRORS}; got {action_error!r}")
-        if isinstance(action_trust_window, bool) or not isinstance(action_trust_window, int) or action_trust_window < 0:
-            raise ValueError(f"Expected action_trust_window an int >= 0 (steps); got {action_trust_window!r}")
+        action_trust_window = nonnegative_int(action_trust_window, "action_trust_window", "steps")
         if action_trust_window and (method != "newton" or action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method='newton' and action_error='goal'; got "
                              f"method={method!r}, action_error={action_error!r}")
@@ -175,9 +174,7 @@ class ActiveInferenceAgent:
         action_blur = nonnegative(action_blur, "action_blur", "pixels")
         if action_blur and action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error='goal'; got action_error={action_error!r}")
-        if isinstance(action_blur_when_still, bool) or not isinstance(action_blur_when_still, int) \
-                or action_blur_when_still < 0:
-            raise ValueError(f"Expected action_blur_when_still an int >= 0 (steps); got {action_blur_when_still!r}")
+        action_blur_when_still = nonnegative_int(action_blur_when_still, "action_blur_when_still", "steps")
         if action_blur_when_still and not action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur={action_blur!r}")
         self.action_blur_when_still = action_blur_when_still
@@ -198,11 +195,9 @@ class ActiveInferenceAgent:
             raise ValueError("Expected efference_copy only with action_error='goal' (the paper's action chases the "
                              f"belief, which would then move with it); got action_error={action_error!r}")
         self.efference_copy = efference_copy
-        if isinstance(reperceive_when_still, bool) or not isinstance(reperceive_when_still, int) \
-                or reperceive_when_still < 0:
-            raise ValueError(f"Expected reperceive_when_still an int >= 0 (steps); got {reperceive_when_still!r}")
+        reperceive_when_still = nonnegative_int(reperceive_when_still, "reperceive_when_still", "steps")
         self.reperceive_when_still = reperceive_when_still
-        self.reperceive_blur = float(nonnegative(reperceive_blur, "reperceive_blur", "pixels"))
+        self.reperceive_blur = nonnegative(reperceive_blur, "reperceive_blur", "pixels")
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window

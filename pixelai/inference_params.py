@@ -130,6 +130,13 @@ def nonnegative(value, name: str, unit: str) -> float:
     return float(value)
 
 
+def nonnegative_int(value, name: str, unit: str) -> int:
+    """value if it is an int >= 0 (not a bool); else ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"Expected {name} an int >= 0 ({unit}); got {value!r}")
+    return value
+
+
 def _check_task_level(task, level) -> None:
     if task not in TASKS:
         raise ValueError(f"Expected task in {TASKS}; got {task!r}")

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit
-from ..inference_params import nonnegative
+from ..inference_params import nonnegative, nonnegative_int
 from ..registry import load_forward_model
 from .metrics import summarise_action, summarise_perception
 from .params import benchmark_params
@@ -139,9 +139,7 @@ class BenchmarkConfig:
         newton_goal = self.method == "newton" and self.action_error == "goal"
         if self.action_trust_window is None:
             object.__setattr__(self, "action_trust_window", DEFAULT_TRUST_WINDOW if newton_goal else 0)
-        if isinstance(self.action_trust_window, bool) or not isinstance(self.action_trust_window, int) \
-                or self.action_trust_window < 0:
-            raise ValueError(f"Expected action_trust_window an int >= 0 (steps); got {self.action_trust_window!r}")
+        nonnegative_int(self.action_trust_window, "action_trust_window", "steps")
         if self.action_trust_window and (self.method != "newton" or self.action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
@@ -160,9 +158,7 @@ class BenchmarkConfig:
         if self.action_blur and self.action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
                              f"with action_error {self.action_error!r}")
-        if isinstance(self.action_blur_when_still, bool) or not isinstance(self.action_blur_when_still, int) \
-                or self.action_blur_when_still < 0:
-            raise ValueError(f"Expected action_blur_when_still an int >= 0 (steps); got {self.action_blur_when_still!r}")
+        nonnegative_int(self.action_blur_when_still, "action_blur_when_still", "steps")
         if self.action_blur_when_still and not self.action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur_when_still="
                              f"{self.action_blur_when_still} with action_blur {self.action_blur}")
@@ -176,9 +172,7 @@ class BenchmarkConfig:
                    stall_tol=self.action_stall_tol)  # validates them
         if self.action_reperceive is None:
             object.__setattr__(self, "action_reperceive", self.action_patience * 2 // 3 if newton_goal else 0)
-        if isinstance(self.action_reperceive, bool) or not isinstance(self.action_reperceive, int) \
-                or self.action_reperceive < 0:
-            raise ValueError(f"Expected action_reperceive an int >= 0 (steps); got {self.action_reperceive!r}")
+        nonnegative_int(self.action_reperceive, "action_reperceive", "steps")
         if self.action_reperceive >= self.action_patience:
             raise ValueError(f"Expected action_reperceive below action_patience ({self.action_patience} steps: a "
                              f"trial still that long stops); got {self.action_reperceive}")

@@ -63,8 +63,8 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
     action_trust_window, action_blur, action_blur_when_still, action_blur_above, action_limit_tol,
-    efference_copy: see ActiveInferenceAgent; patience, stall_window, stall_tol, min_steps: see
-    stopping.ActionStop (with early_exit).
+    efference_copy, reperceive_when_still, reperceive_blur: see ActiveInferenceAgent; patience,
+    stall_window, stall_tol, min_steps: see stopping.ActionStop (with early_exit).
     noise_seed: an int restarts the world's pixel noise from it first, one stream for the
     chunk (the result then depends only on the trials and the seed, not on what the world
     rendered before); a sequence of B seeds gives each trial its own stream, so a trial's frames,
