@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--samples", type=int, default=3200, help="total number of samples (default: %(default)s)")
     d.add_argument("--uniform-fraction", type=float, default=0.25, help="share of uniform samples (default: %(default)s)")
     d.add_argument("--operator-fraction", type=float, default=0.20,
-                   help="share of operator-trajectory samples; the rest are Gaussian (default: %(default)s)")
+                   help="share of operator-trajectory samples; the rest are Gaussian (default: %(default)s; 0 only "
+                        "with --gaussian authors)")
     d.add_argument("--seed", type=int, default=0, help="seed of every random choice and of the pixel noise (default: %(default)s)")
     d.add_argument("--min-coverage", type=float, default=0.04,
                    help="keep a view only if the arm covers more than this fraction of it (default: %(default)s)")

@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic_io import atomic_path
-from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+from .constants import IMAGE_SHAPE, JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
 
 METHODS = ("uniform", "operator", "gaussian")
 GAUSSIANS = ("fitted", "authors")  # the third set's Gaussian: fitted to this operator set, or the authors' fit
@@ -53,8 +53,12 @@ class DatasetConfig:
         if self.samples < 10:
             raise ValueError(f"Expected samples >= 10; got {self.samples}")
         fr = (self.uniform_fraction, self.operator_fraction)
-        if not all(0 < f < 1 for f in fr) or sum(fr) >= 1:
-            raise ValueError(f"Expected fractions in (0, 1) with a sum below 1; got {fr}")
+        if not all(0 <= f < 1 for f in fr) or sum(fr) >= 1:
+            raise ValueError(f"Expected fractions in [0, 1) with a sum below 1; got {fr}")
+        if self.gaussian == "fitted" and self.counts()["operator"] == 0:
+            raise ValueError("Expected operator samples to fit the 'fitted' Gaussian to; got none (samples x "
+                             f"operator_fraction = {self.samples * self.operator_fraction:g}); use gaussian='authors' "
+                             "for a set without operator samples")
         if not 0 <= self.min_coverage < self.max_coverage <= 1:
             raise ValueError("Expected 0 <= min_coverage < max_coverage <= 1; got "
                              f"min_coverage={self.min_coverage}, max_coverage={self.max_coverage}")
@@ -79,9 +83,16 @@ def _keep(world, q, cfg) -> np.ndarray | None:
     return obs[0] if cfg.min_coverage < world.arm_coverage() <= cfg.max_coverage else None
 
 
+def _empty():
+    """No samples: angles (0, n) and observations (0, H, W), for concatenation."""
+    return np.zeros((0, len(JOINT_NAMES))), np.zeros((0, *IMAGE_SHAPE), np.float32)
+
+
 def _collect(world, n, draw, cfg, progress=None):
     """n (angles, observation) pairs from draw() -> q, kept by the coverage filter."""
     angles, images = [], []
+    if n == 0:
+        return _empty()
     while len(angles) < n:
         q = draw()
         obs = _keep(world, q, cfg)
@@ -110,6 +121,8 @@ def sample_operator(world, n, rng, cfg, progress=None):
     # The operator's waypoints come from a broad prior around the working area of the arm.
     mean, cov = np.array(NAO_GAUSSIAN_MEAN), 2.0 * np.array(NAO_GAUSSIAN_COV)
     angles, images = [], []
+    if n == 0:
+        return _empty()
     q = _centred_waypoint(world, rng, cfg, mean, cov)
     while len(angles) < n:
         target = _centred_waypoint(world, rng, cfg, mean, cov)
@@ -163,8 +176,8 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
     with NaoWorld(resolution=cfg.resolution, noise_std=cfg.noise_std, seed=cfg.seed) as world:
         qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar)
         qo, io = sample_operator(world, counts["operator"], rng, cfg, bar)
-        mean, cov = fit_gaussian(qo)
-        drawn = (np.array(NAO_GAUSSIAN_MEAN), np.array(NAO_GAUSSIAN_COV)) if cfg.gaussian == "authors" else (mean, cov)
+        fitted = fit_gaussian(qo) if len(qo) else None
+        drawn = (np.array(NAO_GAUSSIAN_MEAN), np.array(NAO_GAUSSIAN_COV)) if cfg.gaussian == "authors" else fitted
         qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, *drawn, bar)
         resolution = world.resolution
     bar.close()
@@ -174,7 +187,7 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
     provenance = {
         "format": DATASET_FORMAT, "config": {**asdict(cfg), "resolution": list(resolution)},
         "counts": counts, "joint_names": list(JOINT_NAMES), "methods": list(METHODS),
-        "operator_gaussian": {"mean": mean.tolist(), "cov": cov.tolist()},
+        "operator_gaussian": None if fitted is None else {"mean": fitted[0].tolist(), "cov": fitted[1].tolist()},
         "commit": git_commit(), "machine": platform.platform(),
     }
     return {"angles": angles, "images": images, "method": method, "provenance": provenance}

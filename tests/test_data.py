@@ -69,6 +69,19 @@ def test_bad_config():
         DatasetConfig(min_coverage=0.2, max_coverage=0.1)
     with pytest.raises(ValueError, match="max_coverage"):
         DatasetConfig(max_coverage=1.5)
+    with pytest.raises(ValueError, match="fractions"):
+        DatasetConfig(uniform_fraction=-0.1)
+    with pytest.raises(ValueError, match="operator samples to fit"):
+        DatasetConfig(operator_fraction=0.0)  # the 'fitted' Gaussian needs an operator set
+
+
+def test_a_set_without_operator_samples():
+    """operator_fraction 0 with the authors' Gaussian: uniform and Gaussian samples only."""
+    data = make_dataset(DatasetConfig(samples=20, seed=7, uniform_fraction=0.1, operator_fraction=0.0,
+                                      gaussian="authors"), show_progress=False)
+    assert np.bincount(data["method"], minlength=3).tolist() == [2, 0, 18]
+    assert data["angles"].shape == (20, 4) and data["images"].shape == (20, 56, 80)
+    assert data["provenance"]["operator_gaussian"] is None
 
 
 def test_max_coverage_keeps_only_views_where_little_of_the_arm_is_seen():
