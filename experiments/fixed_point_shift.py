@@ -2,6 +2,7 @@
 
     python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --trials results/RUN
         [--results results/RUN] [--level 1] [--blur 2] [--out FILE.json]
+    python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --seeds 0 1 2 ... [--out FILE.json]
 
 For each core of the run's trials.npz (its true pose q and the world's view x there) it takes the
 checkpoint's linearised fixed-point shift delta = (J^T B^2 J)^-1 J^T B^2 (x - g(q))
@@ -11,6 +12,11 @@ ended at its linearised fixed point. With --results (a perception run of the fir
 trials) it also prints, per joint, the correlation between delta and the run's per-core mean
 signed error mu - q at --level, and the run's mean |that bias|: how much of the measured error the
 shift explains.
+
+With --seeds instead of --trials it builds the benchmark's cores for each trial seed (50 poses from
+the authors' Gaussian in view, their views with the seed's pixel noise; no perception is run) and
+prints each checkpoint's mean |delta| per seed and its mean, min and max over the seeds: how much
+the benchmark's perception MAE depends on which 50 cores a seed draws.
 """
 
 from __future__ import annotations
@@ -55,10 +61,39 @@ def run_bias(results: Path, level: int, n_cores: int) -> np.ndarray:
     return np.array([signed[core == c].mean(axis=0) for c in range(n_cores)])
 
 
+def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None) -> dict:
+    """Mean |delta| per joint at the cores of each trial seed, and over the seeds, per checkpoint."""
+    from tqdm import tqdm
+
+    from pixelai.benchmark.trials import build_trial_set, TrialConfig
+
+    sets = {seed: build_trial_set(TrialConfig(seed=seed, tests_per_core=1))
+            for seed in tqdm(seeds, desc="building cores")}  # the cores do not depend on tests_per_core
+    report = {"seeds": seeds, "blur": blur, "cores": sets[seeds[0]].config.n_cores, "checkpoints": {}}
+    for path in checkpoints:
+        per_seed = np.array([np.abs(core_shifts(path, ts.cores, ts.core_images, blur)).mean(axis=0)
+                             for ts in sets.values()])
+        entry = {"per_seed": {str(seed): [round(float(v), 3) for v in row] for seed, row in zip(seeds, per_seed)}}
+        for name, stat in (("mean", per_seed.mean(axis=0)), ("min", per_seed.min(axis=0)), ("max", per_seed.max(axis=0))):
+            entry[name] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, stat)}
+        report["checkpoints"][str(path)] = entry
+        print(f"{path}: mean |shift| at each seed's {report['cores']} cores (deg, {', '.join(JOINT_NAMES)})")
+        for seed, row in zip(seeds, per_seed):
+            print(f"  seed {seed}: " + " / ".join(f"{v:.3f}" for v in row))
+        for name in ("mean", "min", "max"):
+            print(f"  {name} over {len(seeds)} seeds: " + " / ".join(f"{v:.3f}" for v in entry[name].values()))
+    if out is not None:
+        atomic_text(out, json.dumps(report, indent=2))
+    return report
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", type=Path, help="ConvDecoder checkpoints")
-    ap.add_argument("--trials", type=Path, required=True, help="a benchmark results directory with trials.npz")
+    source = ap.add_mutually_exclusive_group(required=True)
+    source.add_argument("--trials", type=Path, help="a benchmark results directory with trials.npz")
+    source.add_argument("--seeds", type=int, nargs="+",
+                        help="build the benchmark's cores of these trial seeds instead (50 cores each)")
     ap.add_argument("--results", type=Path, default=None,
                     help="a perception run of the first checkpoint on those trials, to compare with")
     ap.add_argument("--level", type=int, default=1, choices=(1, 2, 3), help="level of that run (default: %(default)s)")
@@ -68,6 +103,10 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if args.blur < 0:
         ap.error(f"Expected --blur >= 0 (pixels); got {args.blur}")
+    if args.seeds is not None:
+        if args.results is not None:
+            ap.error("Expected --results with --trials (the run's own trial set); got it with --seeds")
+        return seeds_report(args.checkpoints, args.seeds, args.blur, args.out)
     trials_file = args.trials / "trials.npz"
     if not trials_file.is_file():
         ap.error(f"Expected a benchmark's trials.npz in {args.trials}; got no such file")

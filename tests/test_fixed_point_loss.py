@@ -135,3 +135,29 @@ def test_fixed_point_shift_script_reports_the_shift_at_each_core(monkeypatch, tm
     assert json.loads((tmp_path / "shift.json").read_text()) == report
     with pytest.raises(SystemExit):
         main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path / "none")])
+
+
+def test_fixed_point_shift_script_over_trial_seeds(monkeypatch, tmp_path):
+    """--seeds builds each seed's benchmark cores and reports the shift there, per seed and over them."""
+    from pathlib import Path
+
+    pytest.importorskip("pybullet")
+    from pixelai.benchmark.trials import TrialConfig, build_trial_set
+    from pixelai.conv_decoder import SHIPPED_CHECKPOINT
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fixed_point_shift import core_shifts, main
+
+    report = main([str(SHIPPED_CHECKPOINT), "--seeds", "3", "4", "--out", str(tmp_path / "seeds.json")])
+    entry = report["checkpoints"][str(SHIPPED_CHECKPOINT)]
+    for seed in (3, 4):
+        ts = build_trial_set(TrialConfig(seed=seed))  # the benchmark's own trial set of that seed
+        expected = np.abs(core_shifts(SHIPPED_CHECKPOINT, ts.cores, ts.core_images, 2.0)).mean(axis=0)
+        np.testing.assert_allclose(entry["per_seed"][str(seed)], expected, atol=6e-4)
+    rows = np.array(list(entry["per_seed"].values()))
+    np.testing.assert_allclose(list(entry["mean"].values()), rows.mean(axis=0), atol=1e-3)
+    assert list(entry["max"].values()) == rows.max(axis=0).tolist()
+    assert json.loads((tmp_path / "seeds.json").read_text()) == report
+    with pytest.raises(SystemExit):  # --results belongs to one run's trial set
+        main([str(SHIPPED_CHECKPOINT), "--seeds", "3", "--results", str(tmp_path)])
+
