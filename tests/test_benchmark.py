@@ -537,3 +537,35 @@ def _alive(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_perception_over_seeds_known_answer(monkeypatch, tmp_path):
+    """Mean, min, max and the ratio to Table 2 over runs that differ only in their trial seed."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from perception_over_seeds import main
+
+    from pixelai.benchmark.metrics import PAPER_TABLE2
+
+    def write_run(name, seed, mae, blur=2.0):
+        config = {"models": ["decoder"], "tasks": ["perception"], "levels": [1], "perception_blur": blur,
+                  "trials": {"n_cores": 50, "seed": seed}}
+        perception = {"1": {"mae_deg": {j: {"mean": m, "std": 0.0} for j, m in zip(JOINT_NAMES, mae)}}}
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(
+            {"provenance": {"config": config}, "results": {"decoder": {"perception": perception}}}))
+        return str(tmp_path / name)
+
+    a = write_run("a", 0, [1.0, 2.0, 3.0, 4.0])
+    b = write_run("b", 1, [3.0, 2.0, 1.0, 0.0])
+    report = main(["--results", a, b, "--levels", "1", "--out", str(tmp_path / "seeds.json")])
+    level = report["levels"]["1"]
+    assert list(level["mean"].values()) == [2.0, 2.0, 2.0, 2.0]
+    assert list(level["min"].values()) == [1.0, 2.0, 1.0, 0.0] and list(level["max"].values()) == [3.0, 2.0, 3.0, 4.0]
+    assert list(level["mean_over_paper"].values()) == [round(2.0 / m, 3) for m, _ in PAPER_TABLE2[1]]
+    assert json.loads((tmp_path / "seeds.json").read_text()) == report
+    other = write_run("c", 2, [0.0] * 4, blur=0.0)
+    for bad in ([a, other], [a, a], [a, str(tmp_path / "none")], [a, b, "--levels", "2"]):
+        with pytest.raises(SystemExit):  # another setting, the same seed twice, no run, no such level
+            main(["--results", *bad])
