@@ -36,6 +36,7 @@ from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.conv_decoder import ConvDecoder  # noqa: E402
 from pixelai.fixed_point_loss import fixed_point_shift  # noqa: E402
 from perception_error_breakdown import load_trials  # noqa: E402
+from perception_over_seeds import over_seeds, print_over_seeds  # noqa: E402
 
 
 def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float) -> np.ndarray:
@@ -73,15 +74,10 @@ def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None) 
     for path in checkpoints:
         per_seed = np.array([np.abs(core_shifts(path, ts.cores, ts.core_images, blur)).mean(axis=0)
                              for ts in sets.values()])
-        entry = {"per_seed": {str(seed): [round(float(v), 3) for v in row] for seed, row in zip(seeds, per_seed)}}
-        for name, stat in (("mean", per_seed.mean(axis=0)), ("min", per_seed.min(axis=0)), ("max", per_seed.max(axis=0))):
-            entry[name] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, stat)}
+        entry = over_seeds(seeds, per_seed)
         report["checkpoints"][str(path)] = entry
         print(f"{path}: mean |shift| at each seed's {report['cores']} cores (deg, {', '.join(JOINT_NAMES)})")
-        for seed, row in zip(seeds, per_seed):
-            print(f"  seed {seed}: " + " / ".join(f"{v:.3f}" for v in row))
-        for name in ("mean", "min", "max"):
-            print(f"  {name} over {len(seeds)} seeds: " + " / ".join(f"{v:.3f}" for v in entry[name].values()))
+        print_over_seeds(entry, per_seed)
     if out is not None:
         atomic_text(out, json.dumps(report, indent=2))
     return report

@@ -61,6 +61,22 @@ def load_runs(dirs: list[Path], model: str, levels: list[int]) -> dict:
     return runs
 
 
+def over_seeds(seeds: list, rows: np.ndarray) -> dict:
+    """Per-joint figures (S, n) of S seeds: each seed's, rounded, and their mean, min and max."""
+    entry = {"per_seed": {str(s): [round(float(v), 3) for v in row] for s, row in zip(seeds, rows)}}
+    for name, stat in (("mean", rows.mean(axis=0)), ("min", rows.min(axis=0)), ("max", rows.max(axis=0))):
+        entry[name] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, stat)}
+    return entry
+
+
+def print_over_seeds(entry: dict, rows: np.ndarray) -> None:
+    """Print over_seeds' figures, a seed to a line, then the mean, min and max."""
+    for s, row in zip(entry["per_seed"], rows):
+        print(f"  seed {s}: " + " / ".join(f"{v:.3f}" for v in row))
+    for name in ("mean", "min", "max"):
+        print(f"  {name} over {len(rows)} seeds: " + " / ".join(f"{v:.3f}" for v in entry[name].values()))
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", type=Path, nargs="+", required=True, help="benchmark results directories")
@@ -79,16 +95,11 @@ def main(argv=None) -> dict:
     for lvl in args.levels:
         rows = np.array([runs[s][lvl] for s in seeds])
         paper = np.array([m for m, _ in PAPER_TABLE2[lvl]])
-        entry = {"per_seed": {str(s): [round(float(v), 3) for v in row] for s, row in zip(seeds, rows)}}
-        for name, stat in (("mean", rows.mean(axis=0)), ("min", rows.min(axis=0)), ("max", rows.max(axis=0)),
-                           ("mean_over_paper", rows.mean(axis=0) / paper)):
-            entry[name] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, stat)}
+        entry = over_seeds(seeds, rows)
+        entry["mean_over_paper"] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, rows.mean(axis=0) / paper)}
         report["levels"][str(lvl)] = entry
         print(f"level {lvl}")
-        for s, row in zip(seeds, rows):
-            print(f"  seed {s}: " + " / ".join(f"{v:.3f}" for v in row))
-        for name in ("mean", "min", "max"):
-            print(f"  {name}: " + " / ".join(f"{v:.3f}" for v in entry[name].values()))
+        print_over_seeds(entry, rows)
         print("  paper: " + " / ".join(f"{v:.3f}" for v in paper) + "; mean / paper: " +
               " / ".join(f"{v:.2f}x" for v in entry["mean_over_paper"].values()))
     if args.out is not None:
