@@ -90,9 +90,9 @@ def _empty():
 
 def _collect(world, n, draw, cfg, progress=None):
     """n (angles, observation) pairs from draw() -> q, kept by the coverage filter."""
-    angles, images = [], []
     if n == 0:
         return _empty()
+    angles, images = [], []
     while len(angles) < n:
         q = draw()
         obs = _keep(world, q, cfg)
@@ -120,9 +120,9 @@ def sample_operator(world, n, rng, cfg, progress=None):
     """Minimum-jerk moves between hand-centred waypoints, sampled at the camera rate."""
     # The operator's waypoints come from a broad prior around the working area of the arm.
     mean, cov = np.array(NAO_GAUSSIAN_MEAN), 2.0 * np.array(NAO_GAUSSIAN_COV)
-    angles, images = [], []
     if n == 0:
         return _empty()
+    angles, images = [], []
     q = _centred_waypoint(world, rng, cfg, mean, cov)
     while len(angles) < n:
         target = _centred_waypoint(world, rng, cfg, mean, cov)
