@@ -6,8 +6,8 @@
 Each run's summary.json gives the per-joint mean absolute error at each level; this prints them
 per seed, their mean over the seeds (the pooled MAE, every run having the same number of trials)
 with the min and max, and that mean as a multiple of the paper's Table 2. The runs must share
-their configuration apart from the trial seed (and the number of workers), or the spread would
-mix settings with draws of the 50 cores.
+the configuration perception reads apart from the trial seed (they may differ in the action's
+settings and the number of workers), or the spread would mix settings with draws of the 50 cores.
 """
 
 from __future__ import annotations
@@ -26,9 +26,14 @@ from pixelai.benchmark.metrics import PAPER_TABLE2  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 
 
+ACTION_ONLY = ("action_steps", "jacobian_tol", "efference_copy", "noise_streams")
+"""Settings perception does not read (with every action_* one): runs may differ in them."""
+
+
 def _setting(config: dict) -> dict:
-    """The configuration a comparison over seeds must hold fixed."""
-    setting = {k: v for k, v in config.items() if k not in ("models", "tasks", "levels")}
+    """The configuration a comparison over seeds must hold fixed: all that perception reads."""
+    setting = {k: v for k, v in config.items()
+               if k not in ("models", "tasks", "levels", *ACTION_ONLY) and not k.startswith("action_")}
     setting["trials"] = {k: v for k, v in config["trials"].items() if k != "seed"}
     return setting
 

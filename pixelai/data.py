@@ -30,6 +30,9 @@ from .constants import IMAGE_SHAPE, JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV,
 METHODS = ("uniform", "operator", "gaussian")
 GAUSSIANS = ("fitted", "authors")  # the third set's Gaussian: fitted to this operator set, or the authors' fit
 DATASET_FORMAT = 1
+MAX_REJECTED = 20000
+"""Draws in a row without a kept view after which a sampler gives up with an error (a coverage band
+its views almost never fall in): at one render each, well under a minute."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,27 @@ _LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
 _UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
 
 
+class _Rejections:
+    """Counts one sampler's draws since its last kept view; raises once there are `limit` in a row."""
+
+    def __init__(self, method: str, cfg: DatasetConfig, limit: int):
+        self.method, self.cfg, self.limit, self.count = method, cfg, limit, 0
+
+    def kept(self) -> None:
+        self.count = 0
+
+    def rejected(self) -> None:
+        self.count += 1
+        if self.count >= self.limit:
+            cfg = self.cfg
+            share = (f"--{self.method}-fraction" if self.method != "gaussian"
+                     else "the rest of --uniform-fraction and --operator-fraction")
+            raise RuntimeError(
+                f"Expected the {self.method} sampler to find views the arm covers more than {cfg.min_coverage:g} and "
+                f"at most {cfg.max_coverage:g} of; got none in {self.limit} draws in a row. Widen the band "
+                f"(--min-coverage / --max-coverage) or give this method a smaller share ({share})")
+
+
 def _keep(world, q, cfg) -> np.ndarray | None:
     obs = world.reset(q)
     return obs[0] if cfg.min_coverage < world.arm_coverage() <= cfg.max_coverage else None
@@ -88,7 +112,7 @@ def _empty():
     return np.zeros((0, len(JOINT_NAMES))), np.zeros((0, *IMAGE_SHAPE), np.float32)
 
 
-def _collect(world, n, draw, cfg, progress=None):
+def _collect(world, n, draw, cfg, rejections, progress=None):
     """n (angles, observation) pairs from draw() -> q, kept by the coverage filter."""
     if n == 0:
         return _empty()
@@ -96,42 +120,51 @@ def _collect(world, n, draw, cfg, progress=None):
     while len(angles) < n:
         q = draw()
         obs = _keep(world, q, cfg)
-        if obs is not None:
-            angles.append(q)
-            images.append(obs)
-            progress and progress.update()
+        if obs is None:
+            rejections.rejected()
+            continue
+        rejections.kept()
+        angles.append(q)
+        images.append(obs)
+        progress and progress.update()
     return np.array(angles), np.array(images)
 
 
-def sample_uniform(world, n, rng, cfg, progress=None):
-    return _collect(world, n, lambda: rng.uniform(_LOWER, _UPPER), cfg, progress)
+def sample_uniform(world, n, rng, cfg, progress=None, *, max_rejected=MAX_REJECTED):
+    rejections = _Rejections("uniform", cfg, max_rejected)
+    return _collect(world, n, lambda: rng.uniform(_LOWER, _UPPER), cfg, rejections, progress)
 
 
-def _centred_waypoint(world, rng, cfg, mean, cov):
+def _centred_waypoint(world, rng, cfg, mean, cov, rejections):
     while True:
         q = np.clip(rng.multivariate_normal(mean, cov), _LOWER, _UPPER)
         world.reset(q)
         u, v = world.hand_pixel()
         if abs(u - 0.5) <= cfg.centre_box and abs(v - 0.5) <= cfg.centre_box and world.arm_coverage() > cfg.min_coverage:
             return q
+        rejections.rejected()
 
 
-def sample_operator(world, n, rng, cfg, progress=None):
+def sample_operator(world, n, rng, cfg, progress=None, *, max_rejected=MAX_REJECTED):
     """Minimum-jerk moves between hand-centred waypoints, sampled at the camera rate."""
     # The operator's waypoints come from a broad prior around the working area of the arm.
     mean, cov = np.array(NAO_GAUSSIAN_MEAN), 2.0 * np.array(NAO_GAUSSIAN_COV)
     if n == 0:
         return _empty()
+    rejections = _Rejections("operator", cfg, max_rejected)
     angles, images = [], []
-    q = _centred_waypoint(world, rng, cfg, mean, cov)
+    q = _centred_waypoint(world, rng, cfg, mean, cov, rejections)
     while len(angles) < n:
-        target = _centred_waypoint(world, rng, cfg, mean, cov)
+        target = _centred_waypoint(world, rng, cfg, mean, cov, rejections)
         duration = max(np.abs(target - q).max() / cfg.operator_speed, 2.0 / cfg.camera_rate_hz)
         for t in np.arange(1, int(np.ceil(duration * cfg.camera_rate_hz)) + 1) / cfg.camera_rate_hz:
             s = min(t / duration, 1.0)
             qt = q + (target - q) * (10 * s**3 - 15 * s**4 + 6 * s**5)
             obs = _keep(world, qt, cfg)
-            if obs is not None and len(angles) < n:
+            if obs is None:
+                rejections.rejected()
+            elif len(angles) < n:
+                rejections.kept()
                 angles.append(qt)
                 images.append(obs)
                 progress and progress.update()
@@ -146,14 +179,17 @@ def fit_gaussian(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, centred.T @ centred / len(angles)
 
 
-def sample_gaussian(world, n, rng, cfg, mean, cov, progress=None):
+def sample_gaussian(world, n, rng, cfg, mean, cov, progress=None, *, max_rejected=MAX_REJECTED):
+    rejections = _Rejections("gaussian", cfg, max_rejected)
+
     def draw():
         while True:  # samples outside the joint limits are redrawn
             q = rng.multivariate_normal(mean, cov)
             if np.all(q >= _LOWER) and np.all(q <= _UPPER):
                 return q
+            rejections.rejected()
 
-    return _collect(world, n, draw, cfg, progress)
+    return _collect(world, n, draw, cfg, rejections, progress)
 
 
 def git_commit() -> str:
@@ -165,20 +201,24 @@ def git_commit() -> str:
         return "unknown"
 
 
-def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = True) -> dict:
+def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = True,
+                 max_rejected: int = MAX_REJECTED) -> dict:
     """Render the dataset; returns a dict of arrays (angles (N, 4) rad, images (N, 56, 80) uint8,
-    method (N,) index into METHODS) and the provenance."""
+    method (N,) index into METHODS) and the provenance. A sampler that draws `max_rejected` views in
+    a row outside the coverage band raises RuntimeError."""
+    if isinstance(max_rejected, bool) or not isinstance(max_rejected, int) or max_rejected < 1:
+        raise ValueError(f"Expected max_rejected an int >= 1; got {max_rejected!r}")
     from renderers.nao_world import NaoWorld
 
     counts = cfg.counts()
     rng = np.random.default_rng(cfg.seed)
     bar = tqdm(total=cfg.samples, desc="rendering dataset", disable=not show_progress)
     with NaoWorld(resolution=cfg.resolution, noise_std=cfg.noise_std, seed=cfg.seed) as world:
-        qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar)
-        qo, io = sample_operator(world, counts["operator"], rng, cfg, bar)
+        qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar, max_rejected=max_rejected)
+        qo, io = sample_operator(world, counts["operator"], rng, cfg, bar, max_rejected=max_rejected)
         fitted = fit_gaussian(qo) if len(qo) else None
         drawn = (np.array(NAO_GAUSSIAN_MEAN), np.array(NAO_GAUSSIAN_COV)) if cfg.gaussian == "authors" else fitted
-        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, *drawn, bar)
+        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, *drawn, bar, max_rejected=max_rejected)
         resolution = world.resolution
     bar.close()
     angles = np.concatenate([qu, qo, qg]).astype(np.float32)

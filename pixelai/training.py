@@ -9,6 +9,11 @@ with the network (pixelai.fixed_point_loss): the shift of its fixed point from t
 the first `fixed_point_batch` samples of each mini-batch, with the Jacobian taken in eval mode and
 held fixed; the best checkpoint is then the one with the lowest MSE + weight * penalty on the
 held-out set.
+
+`coverage_weight_power` p > 0 (an extension) weights each sample's MSE by max(c, 0.04)^-p, c the
+share of its image the arm covers, normalised to a mean weight of 1 over the training set: the views
+where little of the arm is seen, whose few pixels pin perception the least, count for more; the best
+checkpoint is then the one with the lowest weighted held-out MSE.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ class TrainConfig:
     fixed_point_blur: float = 2.0
     fixed_point_scale_deg: float = 5.0
     fixed_point_batch: int = 50
+    coverage_weight_power: float = 0.0
 
     def __post_init__(self):
         if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
@@ -62,7 +68,8 @@ class TrainConfig:
             raise ValueError(f"Expected dropout in [0, 1); got {self.dropout}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 1:
             raise ValueError(f"Expected width an int >= 1 (ConvDecoder); got {self.width!r}")
-        for name, low, unit in (("fixed_point_weight", 0.0, ""), ("fixed_point_blur", 0.0, " (pixels)")):
+        for name, low, unit in (("fixed_point_weight", 0.0, ""), ("fixed_point_blur", 0.0, " (pixels)"),
+                                ("coverage_weight_power", 0.0, "")):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= low):
                 raise ValueError(f"Expected a finite {name} >= {low}{unit}; got {value!r}")
@@ -81,7 +88,7 @@ RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on
 
 def _run_identity(config: dict) -> dict:
     config = {"dropout": 0.15, "width": 1, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
-              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, **config}  # states written before these were settings
+              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "coverage_weight_power": 0.0, **config}  # states written before these were settings
     return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
 
 
@@ -92,16 +99,38 @@ def split_indices(n: int, test_fraction: float, seed: int) -> tuple[np.ndarray, 
     return np.sort(perm[n_test:]), np.sort(perm[:n_test])
 
 
+ARM_PIXEL_BELOW = 0.55
+"""An observation's pixel shows the arm when darker than this: the world's background is 155/255
+(0.61) and no arm pixel is brighter than about 135/255."""
+
+COVERAGE_FLOOR = 0.04
+"""The least coverage a weight is computed from: the benchmark's and the datasets' filter."""
+
+
+def coverage_weights(images: torch.Tensor, power: float) -> torch.Tensor:
+    """max(c, COVERAGE_FLOOR)^-power (N,) of images (N, 1, 56, 80) in [0, 1], c the share of each
+    image's pixels that show the arm; all ones for power 0."""
+    coverage = (images < ARM_PIXEL_BELOW).flatten(1).float().mean(1)
+    return coverage.clamp_min(COVERAGE_FLOOR) ** -power
+
+
+def _per_sample_mse(pred: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+    return (pred - images).square().flatten(1).mean(1)
+
+
 @torch.no_grad()
-def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, batch: int = 500) -> float:
-    """Mean squared error per pixel, in eval mode."""
+def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, batch: int = 500,
+             weights: torch.Tensor | None = None) -> float:
+    """Mean squared error per pixel, in eval mode; with weights (N,), the weighted mean of the
+    samples' errors."""
     was_training = model.training
     model.eval()
     total = 0.0
     for i in range(0, len(angles), batch):
-        total += torch.nn.functional.mse_loss(model(angles[i:i + batch]), images[i:i + batch], reduction="sum").item()
+        err = _per_sample_mse(model(angles[i:i + batch]), images[i:i + batch])
+        total += (err if weights is None else err * weights[i:i + batch]).sum().item()
     model.train(was_training)
-    return total / images.numel()
+    return total / (len(angles) if weights is None else weights.sum().item())
 
 
 def _fixed_point_loss(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, cfg: TrainConfig,
@@ -138,14 +167,14 @@ def _plot_curve(history: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    train_label = "train, MSE + weight x penalty" if history.get("test_shift_deg") else "train"
-    ax.semilogy(history["step"], history["train"], label=f"{train_label} (running mean)")
-    ax.semilogy(history["step"], history["test"], label="test")
+    objective = "training objective" if history.get("test_objective") else "MSE"
+    ax.semilogy(history["step"], history["train"], label=f"train, {objective} (running mean)")
+    ax.semilogy(history["step"], history["test"], label="test, MSE")
     if history.get("test_objective"):
-        ax.semilogy(history["step"], history["test_objective"], label="test, MSE + weight x penalty")
+        ax.semilogy(history["step"], history["test_objective"], label="test, training objective")
     ax.axhline(0.0015, color="grey", ls=":", label="target 0.0015")
     ax.set_xlabel("optimiser step")
-    ax.set_ylabel("MSE per pixel" + (" (+ weight x penalty, rad^2)" if history.get("test_objective") else ""))
+    ax.set_ylabel("MSE per pixel" + (" / training objective" if history.get("test_objective") else ""))
     ax.legend(loc="upper left")
     ax.grid(alpha=0.3)
     if history.get("test_shift_deg"):
@@ -207,8 +236,15 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     step, best, best_step, best_mse, elapsed = 0, float("inf"), 0, float("inf"), 0.0
     history = {"step": [], "train": [], "test": []}
     fixed_point = cfg.fixed_point_weight > 0
+    weighted = cfg.coverage_weight_power > 0
+    if weighted:  # one normalisation, the training set's, for the batches and the held-out set
+        wa = coverage_weights(ya, cfg.coverage_weight_power)
+        wt = coverage_weights(yt, cfg.coverage_weight_power) / wa.mean()
+        wa = wa / wa.mean()
+    if weighted or fixed_point:
+        history.update(test_objective=[])
     if fixed_point:  # the held-out penalty on up to 1000 test samples spread over the datasets
-        history.update(test_objective=[], test_shift_deg=[])
+        history.update(test_shift_deg=[])
         fp_rows = torch.linspace(0, len(xt) - 1, min(1000, len(xt))).long().to(device)
     last = out / "last.pt"
     if last.is_file():
@@ -256,7 +292,8 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
             idx = order[pos:pos + cfg.batch_size].to(device)
             pos += cfg.batch_size
             pred = model(xa[idx])
-            loss = torch.nn.functional.mse_loss(pred, ya[idx])
+            loss = ((_per_sample_mse(pred, ya[idx]) * wa[idx]).mean() if weighted
+                    else torch.nn.functional.mse_loss(pred, ya[idx]))
             if fixed_point:
                 sub = idx[:cfg.fixed_point_batch]
                 same = pred[:cfg.fixed_point_batch] if model.conv_layers[8].p == 0 else None  # else re-run, no dropout
@@ -274,13 +311,16 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                 history["train"].append(float(np.mean(running)))
                 history["test"].append(test)
                 running = []
-                objective, extra = test, {}
+                objective = evaluate(model, xt, yt, weights=wt) if weighted else test
+                extra = {}
                 if fixed_point:
                     penalty, shift = evaluate_fixed_point(model, xt[fp_rows], yt[fp_rows], cfg)
-                    objective = test + cfg.fixed_point_weight * penalty
-                    history["test_objective"].append(objective)
+                    objective = objective + cfg.fixed_point_weight * penalty
                     history["test_shift_deg"].append(shift)
-                    extra = {"test_objective": objective, "test_shift_deg": shift}
+                    extra = {"test_shift_deg": shift}
+                if weighted or fixed_point:
+                    history["test_objective"].append(objective)
+                    extra["test_objective"] = objective
                 if objective < best:
                     best, best_step, best_mse = objective, step, test
                     model.save(out / "best.pt", test_mse=test, step=step, **extra, **meta)
@@ -296,7 +336,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     finally:
         bar.close()
     elapsed = time.perf_counter() - t_start
-    summary = {"best_test_mse": best_mse, **({"best_test_objective": best} if fixed_point else {}), "best_step": best_step, "steps": step, "seconds": elapsed,
+    summary = {"best_test_mse": best_mse, **({"best_test_objective": best} if fixed_point or weighted else {}), "best_step": best_step, "steps": step, "seconds": elapsed,
                "stop_reason": stop_reason, "device": str(device), "threads": torch.get_num_threads()}
     atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary

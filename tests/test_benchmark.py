@@ -548,9 +548,9 @@ def test_perception_over_seeds_known_answer(monkeypatch, tmp_path):
 
     from pixelai.benchmark.metrics import PAPER_TABLE2
 
-    def write_run(name, seed, mae, blur=2.0):
+    def write_run(name, seed, mae, blur=2.0, **action):
         config = {"models": ["decoder"], "tasks": ["perception"], "levels": [1], "perception_blur": blur,
-                  "trials": {"n_cores": 50, "seed": seed}}
+                  "trials": {"n_cores": 50, "seed": seed}, "action_steps": 1500, "efference_copy": True, **action}
         perception = {"1": {"mae_deg": {j: {"mean": m, "std": 0.0} for j, m in zip(JOINT_NAMES, mae)}}}
         (tmp_path / name).mkdir()
         (tmp_path / name / "summary.json").write_text(json.dumps(
@@ -565,6 +565,8 @@ def test_perception_over_seeds_known_answer(monkeypatch, tmp_path):
     assert list(level["min"].values()) == [1.0, 2.0, 1.0, 0.0] and list(level["max"].values()) == [3.0, 2.0, 3.0, 4.0]
     assert list(level["mean_over_paper"].values()) == [round(2.0 / m, 3) for m, _ in PAPER_TABLE2[1]]
     assert json.loads((tmp_path / "seeds.json").read_text()) == report
+    acting = write_run("d", 3, [2.0] * 4, action_steps=300, efference_copy=False, action_patience=10)
+    assert main(["--results", a, acting, "--levels", "1"])["levels"]["1"]["mean"]["LElbowRoll"] == 3.0
     other = write_run("c", 2, [0.0] * 4, blur=0.0)
     for bad in ([a, other], [a, a], [a, str(tmp_path / "none")], [a, b, "--levels", "2"]):
         with pytest.raises(SystemExit):  # another setting, the same seed twice, no run, no such level

@@ -107,3 +107,15 @@ def test_authors_gaussian_option(small):
     gauss = data["angles"][~first]
     assert not np.array_equal(gauss, small["angles"][~first])
     assert np.abs(gauss.mean(axis=0) - NAO_GAUSSIAN_MEAN).max() < 0.25
+
+
+@pytest.mark.parametrize("method, fractions", [("operator", dict(uniform_fraction=0.0, operator_fraction=0.5)),
+                                               ("uniform", dict(uniform_fraction=0.5, operator_fraction=0.2)),
+                                               ("gaussian", dict(uniform_fraction=0.0, operator_fraction=0.0,
+                                                                 gaussian="authors"))])
+def test_a_band_no_view_falls_in_is_refused_not_searched_forever(method, fractions):
+    cfg = DatasetConfig(samples=10, seed=8, min_coverage=0.9, max_coverage=0.95, **fractions)  # the arm never fills 90 %
+    with pytest.raises(RuntimeError, match=f"the {method} sampler .* none in 50 draws in a row"):
+        make_dataset(cfg, show_progress=False, max_rejected=50)
+    with pytest.raises(ValueError, match="max_rejected an int >= 1"):
+        make_dataset(cfg, show_progress=False, max_rejected=0)

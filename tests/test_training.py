@@ -148,3 +148,51 @@ def test_several_datasets_train_as_their_concatenation(dataset, tmp_path):
     other = _resaved(dataset, tmp_path / "other.npz", resolution=[320, 240])
     with pytest.raises(ValueError, match="one resolution"):
         load_datasets([dataset, other])
+
+
+def test_coverage_weights_follow_the_arm_share_with_a_floor():
+    from pixelai.training import COVERAGE_FLOOR, coverage_weights
+
+    images = torch.full((3, 1, 56, 80), 155 / 255)
+    images[0, 0, :28] = 40 / 255  # half the frame: arm
+    images[1, 0, :2, :56] = 130 / 255  # 112 pixels, 2.5 %: below the floor
+    w = coverage_weights(images, 1.0)  # the third: no arm at all, the floor too
+    assert w.tolist() == pytest.approx([2.0, 1 / COVERAGE_FLOOR, 1 / COVERAGE_FLOOR])
+    assert coverage_weights(images, 2.0)[0].item() == pytest.approx(4.0)
+    assert torch.equal(coverage_weights(images, 0.0), torch.ones(3))
+
+
+def test_weighted_evaluate_is_the_weighted_mean_of_the_samples_errors():
+    from pixelai.training import evaluate
+
+    model = ConvDecoder(np.full(4, -1.0), np.full(4, 1.0)).eval()
+    angles, images = torch.zeros(4, 4), torch.rand(4, 1, 56, 80)
+    with torch.no_grad():
+        err = (model(angles) - images).square().mean((1, 2, 3))
+    weights = torch.tensor([1.0, 0.0, 3.0, 0.5])
+    assert evaluate(model, angles, images, batch=3, weights=weights) == pytest.approx(
+        float((err * weights).sum() / weights.sum()), rel=1e-5)
+    assert evaluate(model, angles, images, batch=3) == pytest.approx(float(err.mean()), rel=1e-5)
+
+
+def test_coverage_weighted_training_selects_on_the_weighted_error(dataset, tmp_path):
+    cfg = TrainConfig(**{**CFG, "max_steps": 20}, coverage_weight_power=1.0)
+    summary = train(dataset, tmp_path / "weighted", cfg, show_progress=False)
+    hist = json.loads((tmp_path / "weighted" / "history.json").read_text())
+    assert len(hist["test_objective"]) == len(hist["test"]) == 2
+    assert summary["best_test_objective"] == pytest.approx(min(hist["test_objective"]))
+    assert hist["step"][int(np.argmin(hist["test_objective"]))] == summary["best_step"]
+    # The blob covers 9.2-9.4 % of every image, so the weights are near 1, but they do reach the gradient: the same seed without them ends elsewhere.
+    plain = tmp_path / "plain"
+    train(dataset, plain, TrainConfig(**{**CFG, "max_steps": 20}), show_progress=False)
+    a = torch.load(tmp_path / "weighted" / "last.pt", weights_only=True)["model"]
+    b = torch.load(plain / "last.pt", weights_only=True)["model"]
+    assert not all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.load(tmp_path / "weighted" / "best.pt", weights_only=True)["metadata"]["train_config"][
+        "coverage_weight_power"] == 1.0
+
+
+@pytest.mark.parametrize("power", [-0.5, float("nan"), float("inf")])
+def test_coverage_weight_power_out_of_range_is_refused(power):
+    with pytest.raises(ValueError, match="coverage_weight_power"):
+        TrainConfig(coverage_weight_power=power)
