@@ -237,10 +237,10 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     history = {"step": [], "train": [], "test": []}
     fixed_point = cfg.fixed_point_weight > 0
     weighted = cfg.coverage_weight_power > 0
-    if weighted:  # one normalisation, the training set's, for the batches and the held-out set
+    if weighted:  # the batches' weights have mean 1 over the training set; the held-out error is a weighted mean
         wa = coverage_weights(ya, cfg.coverage_weight_power)
-        wt = coverage_weights(yt, cfg.coverage_weight_power) / wa.mean()
         wa = wa / wa.mean()
+        wt = coverage_weights(yt, cfg.coverage_weight_power)
     if weighted or fixed_point:
         history.update(test_objective=[])
     if fixed_point:  # the held-out penalty on up to 1000 test samples spread over the datasets
