@@ -1,7 +1,7 @@
 """Where a decoder's perception would settle at the benchmark's cores, without running it.
 
     python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --trials results/RUN
-        [--results results/RUN] [--level 1] [--blur 2] [--out FILE.json]
+        [--results results/RUN] [--level 1] [--blur 2] [--worst K] [--out FILE.json]
     python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --seeds 0 1 2 ... [--out FILE.json]
 
 For each core of the run's trials.npz (its true pose q and the world's view x there) it takes the
@@ -11,7 +11,9 @@ per joint over the cores: what the per-joint MAE of perception would be if every
 ended at its linearised fixed point. With --results (a perception run of the first checkpoint on those
 trials) it also prints, per joint, the correlation between delta and the run's per-core mean
 signed error mu - q at --level, and the run's mean |that bias|: how much of the measured error the
-shift explains.
+shift explains. With --worst K it lists the first checkpoint's K cores of the largest |delta| (summed
+over the joints), with the share of the arm in each view and each core's share of the sum of |delta|
+over the cores per joint: how few cores the mean is made of.
 
 With --seeds instead of --trials it builds the benchmark's cores for each trial seed (50 poses from
 the authors' Gaussian in view, their views with the seed's pixel noise; no perception is run) and
@@ -35,7 +37,7 @@ from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.conv_decoder import ConvDecoder  # noqa: E402
 from pixelai.fixed_point_loss import fixed_point_shift  # noqa: E402
-from perception_error_breakdown import load_trials  # noqa: E402
+from perception_error_breakdown import core_coverage, load_trials  # noqa: E402
 from perception_over_seeds import over_seeds, print_over_seeds  # noqa: E402
 
 
@@ -83,6 +85,23 @@ def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None) 
     return report
 
 
+def worst_cores(trials: Path, shifts: np.ndarray, k: int) -> list[dict]:
+    """The k cores of the largest summed |delta| (C, n deg): index, coverage, delta, share of the sum."""
+    magnitude = np.abs(shifts)
+    order = np.argsort(-magnitude.sum(axis=1), kind="stable")[:k]
+    coverage = core_coverage(trials)
+    rows = []
+    print(f"the {len(order)} cores of the largest shift (deg; share of the sum over the {len(shifts)} cores):")
+    for c in order:
+        share = magnitude[c] / magnitude.sum(axis=0)
+        rows.append({"core": int(c), "coverage": round(float(coverage[c]), 4),
+                     "shift_deg": {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, shifts[c])},
+                     "share": {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, share)}})
+        print(f"  core {c} (the arm covers {100 * coverage[c]:.1f} %): " +
+              " / ".join(f"{v:+.2f} ({100 * f:.0f} %)" for v, f in zip(shifts[c], share)))
+    return rows
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", type=Path, help="ConvDecoder checkpoints")
@@ -95,13 +114,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--level", type=int, default=1, choices=(1, 2, 3), help="level of that run (default: %(default)s)")
     ap.add_argument("--blur", type=float, default=2.0,
                     help="perception's error blur (px; the benchmark's decoder default: %(default)s)")
+    ap.add_argument("--worst", type=int, default=0,
+                    help="with --trials: list the first checkpoint's K cores of the largest shift (default: none)")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = ap.parse_args(argv)
     if args.blur < 0:
         ap.error(f"Expected --blur >= 0 (pixels); got {args.blur}")
+    if args.worst < 0:
+        ap.error(f"Expected --worst >= 0 (cores); got {args.worst}")
     if args.seeds is not None:
-        if args.results is not None:
-            ap.error("Expected --results with --trials (the run's own trial set); got it with --seeds")
+        for given, name in ((args.results is not None, "--results"), (args.worst > 0, "--worst")):
+            if given:
+                ap.error(f"Expected {name} with --trials (the run's own trial set); got it with --seeds")
         return seeds_report(args.checkpoints, args.seeds, args.blur, args.out)
     trials_file = args.trials / "trials.npz"
     if not trials_file.is_file():
@@ -116,6 +140,8 @@ def main(argv=None) -> dict:
         report["checkpoints"][str(path)] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, mean_abs)}
         print(f"{path}: mean |shift| at the {len(cores)} cores (deg) " +
               " / ".join(f"{v:.3f}" for v in mean_abs) + f" ({', '.join(JOINT_NAMES)})")
+    if args.worst > 0:
+        report["worst"] = worst_cores(args.trials, shifts[args.checkpoints[0]], args.worst)
     if args.results is not None:
         bias = run_bias(args.results, args.level, len(cores))
         first = shifts[args.checkpoints[0]]

@@ -161,3 +161,33 @@ def test_fixed_point_shift_script_over_trial_seeds(monkeypatch, tmp_path):
     with pytest.raises(SystemExit):  # --results belongs to one run's trial set
         main([str(SHIPPED_CHECKPOINT), "--seeds", "3", "--results", str(tmp_path)])
 
+
+
+def test_fixed_point_shift_script_lists_the_cores_of_the_largest_shift(monkeypatch, tmp_path):
+    from pathlib import Path
+
+    pytest.importorskip("pybullet")
+    from pixelai.conv_decoder import SHIPPED_CHECKPOINT, ConvDecoder
+    from renderers.nao_world import NaoWorld
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fixed_point_shift import core_shifts, main
+
+    cores = np.array([[0.3, 0.1, 0.2, -0.8], [0.54, 0.0, 0.13, -0.7], [0.6, 0.2, -0.3, -0.5]], np.float32)
+    offsets = np.radians([[1.0, 1.0, 1.0, 1.0], [3.0, -3.0, 3.0, -3.0], [0.0, 0.0, 0.0, 0.0]]).astype(np.float32)
+    with torch.no_grad():  # views of poses off by 1, 3 and 0 deg
+        views = ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINT)(torch.as_tensor(cores + offsets)).numpy()
+    np.savez(tmp_path / "trials.npz", cores=cores, core_images=views)
+    got = np.abs(core_shifts(SHIPPED_CHECKPOINT, cores, views, 2.0))
+    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--worst", "2"])
+    order = np.argsort(-got.sum(axis=1))[:2]
+    assert [row["core"] for row in report["worst"]] == order.tolist() and order[0] == 1
+    for row in report["worst"]:
+        c = row["core"]
+        np.testing.assert_allclose(list(row["share"].values()), got[c] / got.sum(axis=0), atol=6e-4)
+        with NaoWorld() as world:
+            world.reset(cores[c].astype(np.float64))
+            assert row["coverage"] == pytest.approx(world.arm_coverage(), abs=1e-4)
+    for bad in (["--worst", "-1"], ["--worst", "1", "--seeds", "3"]):
+        with pytest.raises(SystemExit):
+            main([str(SHIPPED_CHECKPOINT), *(["--trials", str(tmp_path)] if "--seeds" not in bad else []), *bad])
