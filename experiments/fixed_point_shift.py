@@ -1,8 +1,9 @@
 """Where a decoder's perception would settle at the benchmark's cores, without running it.
 
     python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --trials results/RUN
-        [--results results/RUN] [--level 1] [--blur 2] [--worst K] [--out FILE.json]
-    python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --seeds 0 1 2 ... [--out FILE.json]
+        [--results results/RUN] [--level 1] [--blur 2] [--worst K] [--noise-split] [--out FILE.json]
+    python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --seeds 0 1 2 ... [--noise-split]
+        [--out FILE.json]
 
 For each core of the run's trials.npz (its true pose q and the world's view x there) it takes the
 checkpoint's linearised fixed-point shift delta = (J^T B^2 J)^-1 J^T B^2 (x - g(q))
@@ -13,7 +14,10 @@ trials) it also prints, per joint, the correlation between delta and the run's p
 signed error mu - q at --level, and the run's mean |that bias|: how much of the measured error the
 shift explains. With --worst K it lists the first checkpoint's K cores of the largest |delta| (summed
 over the joints), with the share of the arm in each view and each core's share of the sum of |delta|
-over the cores per joint: how few cores the mean is made of.
+over the cores per joint: how few cores the mean is made of. With --noise-split it renders each
+core's view again in the world without pixel noise (x0) and splits delta, which is linear in the
+residual, into the decoder's part (x0 - g(q)) and the camera noise's part (x - x0): how much of
+the shift a perfect decoder would still leave.
 
 With --seeds instead of --trials it builds the benchmark's cores for each trial seed (50 poses from
 the authors' Gaussian in view, their views with the seed's pixel noise; no perception is run) and
@@ -49,6 +53,26 @@ def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float) -
     return np.degrees(fixed_point_shift(jac.double(), residual, blur=blur).numpy())
 
 
+def clean_views(cores: np.ndarray) -> np.ndarray:
+    """(C, 1, 56, 80) float32: the world's views at the cores without pixel noise."""
+    from renderers.nao_world import NaoWorld
+
+    with NaoWorld(noise_std=0.0) as world:
+        return np.array([world.reset(q) for q in np.asarray(cores, dtype=np.float64)], dtype=np.float32)
+
+
+def noise_split(checkpoint, cores: np.ndarray, views: np.ndarray, clean: np.ndarray, blur: float) -> dict:
+    """Mean |delta| per joint (deg) of the decoder's part (clean - g) and the noise's part (views - clean)."""
+    decoder = core_shifts(checkpoint, cores, clean, blur)
+    total = core_shifts(checkpoint, cores, views, blur)
+    return {"decoder": np.abs(decoder).mean(axis=0), "noise": np.abs(total - decoder).mean(axis=0)}
+
+
+def _print_split(label: str, split: dict) -> None:
+    print(f"  {label}: the decoder's part " + " / ".join(f"{v:.3f}" for v in split["decoder"]) +
+          ", the camera noise's part " + " / ".join(f"{v:.3f}" for v in split["noise"]) + " (deg)")
+
+
 def run_bias(results: Path, level: int, n_cores: int) -> np.ndarray:
     """(C, n) the run's per-core mean signed error mu - q (deg) of the decoder's perception at a level."""
     core, mu, truth = load_trials(results / "trials.csv", "decoder", level)
@@ -64,8 +88,9 @@ def run_bias(results: Path, level: int, n_cores: int) -> np.ndarray:
     return np.array([signed[core == c].mean(axis=0) for c in range(n_cores)])
 
 
-def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None) -> dict:
-    """Mean |delta| per joint at the cores of each trial seed, and over the seeds, per checkpoint."""
+def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None, split: bool = False) -> dict:
+    """Mean |delta| per joint at the cores of each trial seed, and over the seeds, per checkpoint
+    (with split: also its decoder's and noise's parts, each over the seeds)."""
     from tqdm import tqdm
 
     from pixelai.benchmark.trials import build_trial_set, TrialConfig
@@ -73,6 +98,7 @@ def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None) 
     sets = {seed: build_trial_set(TrialConfig(seed=seed, tests_per_core=1))
             for seed in tqdm(seeds, desc="building cores")}  # the cores do not depend on tests_per_core
     report = {"seeds": seeds, "blur": blur, "cores": sets[seeds[0]].config.n_cores, "checkpoints": {}}
+    clean = {seed: clean_views(ts.cores) for seed, ts in sets.items()} if split else {}
     for path in checkpoints:
         per_seed = np.array([np.abs(core_shifts(path, ts.cores, ts.core_images, blur)).mean(axis=0)
                              for ts in sets.values()])
@@ -80,6 +106,12 @@ def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None) 
         report["checkpoints"][str(path)] = entry
         print(f"{path}: mean |shift| at each seed's {report['cores']} cores (deg, {', '.join(JOINT_NAMES)})")
         print_over_seeds(entry, per_seed)
+        if split:
+            parts = [noise_split(path, ts.cores, ts.core_images, clean[seed], blur) for seed, ts in sets.items()]
+            entry["split"] = {part: over_seeds(seeds, np.array([p[part] for p in parts]))
+                              for part in ("decoder", "noise")}
+            _print_split(f"mean over {len(seeds)} seeds",
+                         {part: np.array(list(entry["split"][part]["mean"].values())) for part in entry["split"]})
     if out is not None:
         atomic_text(out, json.dumps(report, indent=2))
     return report
@@ -116,6 +148,9 @@ def main(argv=None) -> dict:
                     help="perception's error blur (px; the benchmark's decoder default: %(default)s)")
     ap.add_argument("--worst", type=int, default=0,
                     help="with --trials: list the first checkpoint's K cores of the largest shift (default: none)")
+    ap.add_argument("--noise-split", action="store_true",
+                    help="split the shift into the decoder's part and the camera noise's part (renders the cores "
+                         "again without noise; needs pybullet)")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = ap.parse_args(argv)
     if args.blur < 0:
@@ -126,7 +161,7 @@ def main(argv=None) -> dict:
         for given, name in ((args.results is not None, "--results"), (args.worst > 0, "--worst")):
             if given:
                 ap.error(f"Expected {name} with --trials (the run's own trial set); got it with --seeds")
-        return seeds_report(args.checkpoints, args.seeds, args.blur, args.out)
+        return seeds_report(args.checkpoints, args.seeds, args.blur, args.out, split=args.noise_split)
     trials_file = args.trials / "trials.npz"
     if not trials_file.is_file():
         ap.error(f"Expected a benchmark's trials.npz in {args.trials}; got no such file")
@@ -134,12 +169,18 @@ def main(argv=None) -> dict:
     cores, views = trials["cores"], trials["core_images"]
     report = {"trials": str(args.trials), "blur": args.blur, "cores": len(cores), "checkpoints": {}}
     shifts = {}
+    clean = clean_views(cores) if args.noise_split else None
     for path in args.checkpoints:
         shifts[path] = core_shifts(path, cores, views, args.blur)
         mean_abs = np.abs(shifts[path]).mean(axis=0)
         report["checkpoints"][str(path)] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, mean_abs)}
         print(f"{path}: mean |shift| at the {len(cores)} cores (deg) " +
               " / ".join(f"{v:.3f}" for v in mean_abs) + f" ({', '.join(JOINT_NAMES)})")
+        if clean is not None:
+            split = noise_split(path, cores, views, clean, args.blur)
+            report.setdefault("split", {})[str(path)] = {
+                part: {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, split[part])} for part in split}
+            _print_split("split", split)
     if args.worst > 0:
         report["worst"] = worst_cores(args.trials, shifts[args.checkpoints[0]], args.worst)
     if args.results is not None:

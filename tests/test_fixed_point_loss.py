@@ -191,3 +191,32 @@ def test_fixed_point_shift_script_lists_the_cores_of_the_largest_shift(monkeypat
     for bad in (["--worst", "-1"], ["--worst", "1", "--seeds", "3"]):
         with pytest.raises(SystemExit):
             main([str(SHIPPED_CHECKPOINT), *(["--trials", str(tmp_path)] if "--seeds" not in bad else []), *bad])
+
+
+def test_fixed_point_shift_script_splits_the_shift_into_decoder_and_noise(monkeypatch, tmp_path):
+    """--noise-split: the decoder's part is the shift at the noise-free view, the rest the noise's."""
+    from pathlib import Path
+
+    pytest.importorskip("pybullet")
+    from pixelai.conv_decoder import SHIPPED_CHECKPOINT
+    from renderers.nao_world import NaoWorld
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fixed_point_shift import clean_views, core_shifts, main
+
+    cores = np.array([[0.3, 0.1, 0.2, -0.8], [0.54, 0.0, 0.13, -0.7]])
+    with NaoWorld(noise_std=0.05, seed=1) as world:  # strong noise, so that its part is plain to see
+        views = np.array([world.reset(q) for q in cores], dtype=np.float32)
+    clean = clean_views(cores)
+    assert 0.01 < np.abs(views - clean).mean() < 0.05
+    np.savez(tmp_path / "trials.npz", cores=cores, core_images=views)
+    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--noise-split"])
+    split = report["split"][str(SHIPPED_CHECKPOINT)]
+    decoder = core_shifts(SHIPPED_CHECKPOINT, cores, clean, 2.0)
+    noise = core_shifts(SHIPPED_CHECKPOINT, cores, views, 2.0) - decoder
+    np.testing.assert_allclose(list(split["decoder"].values()), np.abs(decoder).mean(axis=0), atol=6e-4)
+    np.testing.assert_allclose(list(split["noise"].values()), np.abs(noise).mean(axis=0), atol=6e-4)
+    assert max(split["noise"].values()) > 0.01
+    np.savez(tmp_path / "trials.npz", cores=cores, core_images=clean)  # noise-free views: no noise part
+    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--noise-split"])
+    assert max(report["split"][str(SHIPPED_CHECKPOINT)]["noise"].values()) == 0.0
