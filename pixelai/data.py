@@ -81,25 +81,46 @@ _LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
 _UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
 
 
+REJECTION_REASONS = {
+    "band": "outside the coverage band",
+    "waypoint": "operator waypoints without the hand near the image centre",
+    "limits": "Gaussian draws outside the joint limits",
+}
+"""Why a draw gives no kept view; _Rejections counts each."""
+
+
 class _Rejections:
-    """Counts one sampler's draws since its last kept view; raises once there are `limit` in a row."""
+    """Counts one sampler's draws since its last kept view, per reason (REJECTION_REASONS); raises
+    once there are `limit` in a row, naming the reasons and the setting that governs each."""
 
     def __init__(self, method: str, cfg: DatasetConfig, limit: int):
-        self.method, self.cfg, self.limit, self.count = method, cfg, limit, 0
+        self.method, self.cfg, self.limit = method, cfg, limit
+        self.counts = dict.fromkeys(REJECTION_REASONS, 0)
+
+    @property
+    def count(self) -> int:
+        return sum(self.counts.values())
 
     def kept(self) -> None:
-        self.count = 0
+        self.counts = dict.fromkeys(REJECTION_REASONS, 0)
 
-    def rejected(self) -> None:
-        self.count += 1
+    def rejected(self, reason: str) -> None:
+        self.counts[reason] += 1
         if self.count >= self.limit:
             cfg = self.cfg
             share = (f"--{self.method}-fraction" if self.method != "gaussian"
                      else "the rest of --uniform-fraction and --operator-fraction")
+            fixes = {"band": "widen the band (--min-coverage / --max-coverage)",
+                     "waypoint": f"widen DatasetConfig.centre_box ({cfg.centre_box:g}) or lower --min-coverage, "
+                                 "which a waypoint must also pass",
+                     "limits": "choose a Gaussian inside the limits (--gaussian)"}
+            seen = [r for r in REJECTION_REASONS if self.counts[r]]
+            advice = "; ".join(fixes[r] for r in seen)
             raise RuntimeError(
                 f"Expected the {self.method} sampler to find views the arm covers more than {cfg.min_coverage:g} and "
-                f"at most {cfg.max_coverage:g} of; got none in {self.limit} draws in a row. Widen the band "
-                f"(--min-coverage / --max-coverage) or give this method a smaller share ({share})")
+                f"at most {cfg.max_coverage:g} of; got none in {self.limit} draws in a row ("
+                + ", ".join(f"{self.counts[r]} {REJECTION_REASONS[r]}" for r in seen)
+                + "). " + advice[0].upper() + advice[1:] + f"; or give this method a smaller share ({share})")
 
 
 def _keep(world, q, cfg) -> np.ndarray | None:
@@ -121,7 +142,7 @@ def _collect(world, n, draw, cfg, rejections, progress=None):
         q = draw()
         obs = _keep(world, q, cfg)
         if obs is None:
-            rejections.rejected()
+            rejections.rejected("band")
             continue
         rejections.kept()
         angles.append(q)
@@ -142,7 +163,7 @@ def _centred_waypoint(world, rng, cfg, mean, cov, rejections):
         u, v = world.hand_pixel()
         if abs(u - 0.5) <= cfg.centre_box and abs(v - 0.5) <= cfg.centre_box and world.arm_coverage() > cfg.min_coverage:
             return q
-        rejections.rejected()
+        rejections.rejected("waypoint")
 
 
 def sample_operator(world, n, rng, cfg, progress=None, *, max_rejected=MAX_REJECTED):
@@ -162,7 +183,7 @@ def sample_operator(world, n, rng, cfg, progress=None, *, max_rejected=MAX_REJEC
             qt = q + (target - q) * (10 * s**3 - 15 * s**4 + 6 * s**5)
             obs = _keep(world, qt, cfg)
             if obs is None:
-                rejections.rejected()
+                rejections.rejected("band")
             elif len(angles) < n:
                 rejections.kept()
                 angles.append(qt)
@@ -187,7 +208,7 @@ def sample_gaussian(world, n, rng, cfg, mean, cov, progress=None, *, max_rejecte
             q = rng.multivariate_normal(mean, cov)
             if np.all(q >= _LOWER) and np.all(q <= _UPPER):
                 return q
-            rejections.rejected()
+            rejections.rejected("limits")
 
     return _collect(world, n, draw, cfg, rejections, progress)
 

@@ -1,11 +1,14 @@
 """Dataset generation: the three methods, their proportions, the coverage filter, provenance."""
 
+import re
+
 import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
 
-from pixelai.data import METHODS, DatasetConfig, fit_gaussian, load_dataset, make_dataset, save_dataset  # noqa: E402
+from pixelai.data import (METHODS, REJECTION_REASONS, DatasetConfig, fit_gaussian, load_dataset,  # noqa: E402
+                          make_dataset, save_dataset)
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +118,15 @@ def test_authors_gaussian_option(small):
                                                                  gaussian="authors"))])
 def test_a_band_no_view_falls_in_is_refused_not_searched_forever(method, fractions):
     cfg = DatasetConfig(samples=10, seed=8, min_coverage=0.9, max_coverage=0.95, **fractions)  # the arm never fills 90 %
-    with pytest.raises(RuntimeError, match=f"the {method} sampler .* none in 50 draws in a row"):
+    with pytest.raises(RuntimeError, match=f"the {method} sampler .* none in 50 draws in a row") as err:
         make_dataset(cfg, show_progress=False, max_rejected=50)
+    message = str(err.value)
+    counts = {reason: int(m.group(1)) if (m := re.search(rf"(\d+) {text}", message)) else 0
+              for reason, text in REJECTION_REASONS.items()}
+    assert sum(counts.values()) == 50
+    if method == "operator":  # its waypoints need the arm in view too: none passes, and the message says why
+        assert counts["waypoint"] == 50 and "centre_box" in message
+    else:
+        assert counts["band"] > 0 and counts["waypoint"] == 0 and "--min-coverage" in message
     with pytest.raises(ValueError, match="max_rejected an int >= 1"):
         make_dataset(cfg, show_progress=False, max_rejected=0)
