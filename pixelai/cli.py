@@ -33,7 +33,8 @@ def _train(args) -> int:
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
                       dropout=args.dropout, width=args.width, fixed_point_weight=args.fixed_point_weight,
                       fixed_point_blur=args.fixed_point_blur, fixed_point_scale_deg=args.fixed_point_scale,
-                      fixed_point_batch=args.fixed_point_batch, coverage_weight_power=args.coverage_weight_power)
+                      fixed_point_batch=args.fixed_point_batch, coverage_weight_power=args.coverage_weight_power,
+                      loss_blur_weight=args.loss_blur_weight, loss_blur=args.loss_blur)
     dataset = args.dataset[0] if len(args.dataset) == 1 else args.dataset
     summary = train(dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
                     max_seconds=args.max_seconds, init=args.init)
@@ -112,6 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight each sample's MSE by max(coverage, 0.04)^-P, coverage the share of its image "
                         "the arm covers (mean weight 1), so views showing little of the arm count more; 0: the "
                         "paper's plain MSE (default: %(default)s)")
+    t.add_argument("--loss-blur-weight", type=float, default=0.0,
+                   help="add this weight x the mean squared error of the residual seen through a Gaussian blur "
+                        "(--loss-blur), what perception's error blur sees, to each sample's MSE; 0: the paper's "
+                        "plain MSE (default: %(default)s)")
+    t.add_argument("--loss-blur", type=float, default=2.0,
+                   help="std (pixels) of that blur (the benchmark's decoder perception blur; default: %(default)s)")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     t.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")

@@ -32,6 +32,7 @@ from .atomic_io import atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_datasets
 from .fixed_point_loss import fixed_point_penalty, fixed_point_shift
+from .image_blur import GaussianBlur
 from .perception import eval_mode
 
 
@@ -56,6 +57,8 @@ class TrainConfig:
     fixed_point_scale_deg: float = 5.0
     fixed_point_batch: int = 50
     coverage_weight_power: float = 0.0
+    loss_blur_weight: float = 0.0
+    loss_blur: float = 2.0
 
     def __post_init__(self):
         if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
@@ -69,10 +72,12 @@ class TrainConfig:
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 1:
             raise ValueError(f"Expected width an int >= 1 (ConvDecoder); got {self.width!r}")
         for name, low, unit in (("fixed_point_weight", 0.0, ""), ("fixed_point_blur", 0.0, " (pixels)"),
-                                ("coverage_weight_power", 0.0, "")):
+                                ("coverage_weight_power", 0.0, ""), ("loss_blur_weight", 0.0, "")):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= low):
                 raise ValueError(f"Expected a finite {name} >= {low}{unit}; got {value!r}")
+        if not (math.isfinite(self.loss_blur) and self.loss_blur > 0):
+            raise ValueError(f"Expected a finite loss_blur > 0 (pixels); got {self.loss_blur!r}")
         if not (math.isfinite(self.fixed_point_scale_deg) and self.fixed_point_scale_deg > 0):
             raise ValueError(f"Expected a finite fixed_point_scale_deg > 0 (deg); got {self.fixed_point_scale_deg!r}")
         batch = self.fixed_point_batch
@@ -88,7 +93,8 @@ RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on
 
 def _run_identity(config: dict) -> dict:
     config = {"dropout": 0.15, "width": 1, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
-              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "coverage_weight_power": 0.0, **config}  # states written before these were settings
+              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "coverage_weight_power": 0.0,
+              "loss_blur_weight": 0.0, "loss_blur": 2.0, **config}  # states written before these were settings
     return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
 
 
@@ -114,20 +120,34 @@ def coverage_weights(images: torch.Tensor, power: float) -> torch.Tensor:
     return coverage.clamp_min(COVERAGE_FLOOR) ** -power
 
 
-def _per_sample_mse(pred: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
-    return (pred - images).square().flatten(1).mean(1)
+def _per_sample_mse(pred: torch.Tensor, images: torch.Tensor, blur: GaussianBlur | None = None,
+                    blur_weight: float = 0.0) -> torch.Tensor:
+    """(B,) mean of (pred - images)^2 per pixel, plus blur_weight x that of B (pred - images)
+    with blur B (TrainConfig.loss_blur_weight)."""
+    residual = pred - images
+    err = residual.square().flatten(1).mean(1)
+    if blur is not None and blur_weight > 0:
+        err = err + blur_weight * blur(residual).square().flatten(1).mean(1)
+    return err
+
+
+def loss_blur_of(cfg: TrainConfig) -> GaussianBlur | None:
+    """The blur of the training loss's second term, None when that term is off."""
+    return GaussianBlur(cfg.loss_blur) if cfg.loss_blur_weight > 0 else None
 
 
 @torch.no_grad()
 def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, batch: int = 500,
-             weights: torch.Tensor | None = None) -> float:
+             weights: torch.Tensor | None = None, blur: GaussianBlur | None = None,
+             blur_weight: float = 0.0) -> float:
     """Mean squared error per pixel, in eval mode; with weights (N,), the weighted mean of the
-    samples' errors."""
+    samples' errors; with blur and blur_weight, each sample's error is _per_sample_mse's (the MSE
+    plus blur_weight x the blurred residual's)."""
     was_training = model.training
     model.eval()
     total = 0.0
     for i in range(0, len(angles), batch):
-        err = _per_sample_mse(model(angles[i:i + batch]), images[i:i + batch])
+        err = _per_sample_mse(model(angles[i:i + batch]), images[i:i + batch], blur, blur_weight)
         total += (err if weights is None else err * weights[i:i + batch]).sum().item()
     model.train(was_training)
     return total / (len(angles) if weights is None else weights.sum().item())
@@ -237,11 +257,13 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     history = {"step": [], "train": [], "test": []}
     fixed_point = cfg.fixed_point_weight > 0
     weighted = cfg.coverage_weight_power > 0
+    blur = loss_blur_of(cfg)
+    blurred = blur is not None
     if weighted:  # the batches' weights have mean 1 over the training set; the held-out error is a weighted mean
         wa = coverage_weights(ya, cfg.coverage_weight_power)
         wa = wa / wa.mean()
         wt = coverage_weights(yt, cfg.coverage_weight_power)
-    if weighted or fixed_point:
+    if weighted or fixed_point or blurred:
         history.update(test_objective=[])
     if fixed_point:  # the held-out penalty on up to 1000 test samples spread over the datasets
         history.update(test_shift_deg=[])
@@ -292,8 +314,11 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
             idx = order[pos:pos + cfg.batch_size].to(device)
             pos += cfg.batch_size
             pred = model(xa[idx])
-            loss = ((_per_sample_mse(pred, ya[idx]) * wa[idx]).mean() if weighted
-                    else torch.nn.functional.mse_loss(pred, ya[idx]))
+            if weighted or blurred:
+                err = _per_sample_mse(pred, ya[idx], blur, cfg.loss_blur_weight)
+                loss = (err * wa[idx]).mean() if weighted else err.mean()
+            else:
+                loss = torch.nn.functional.mse_loss(pred, ya[idx])
             if fixed_point:
                 sub = idx[:cfg.fixed_point_batch]
                 same = pred[:cfg.fixed_point_batch] if model.conv_layers[8].p == 0 else None  # else re-run, no dropout
@@ -311,14 +336,15 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                 history["train"].append(float(np.mean(running)))
                 history["test"].append(test)
                 running = []
-                objective = evaluate(model, xt, yt, weights=wt) if weighted else test
+                objective = (evaluate(model, xt, yt, weights=wt if weighted else None, blur=blur,
+                                      blur_weight=cfg.loss_blur_weight) if weighted or blurred else test)
                 extra = {}
                 if fixed_point:
                     penalty, shift = evaluate_fixed_point(model, xt[fp_rows], yt[fp_rows], cfg)
                     objective = objective + cfg.fixed_point_weight * penalty
                     history["test_shift_deg"].append(shift)
                     extra = {"test_shift_deg": shift}
-                if weighted or fixed_point:
+                if weighted or fixed_point or blurred:
                     history["test_objective"].append(objective)
                     extra["test_objective"] = objective
                 if objective < best:
@@ -336,7 +362,8 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     finally:
         bar.close()
     elapsed = time.perf_counter() - t_start
-    summary = {"best_test_mse": best_mse, **({"best_test_objective": best} if fixed_point or weighted else {}), "best_step": best_step, "steps": step, "seconds": elapsed,
+    summary = {"best_test_mse": best_mse, **({"best_test_objective": best} if fixed_point or weighted or blurred else {}),
+               "best_step": best_step, "steps": step, "seconds": elapsed,
                "stop_reason": stop_reason, "device": str(device), "threads": torch.get_num_threads()}
     atomic_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -196,3 +196,42 @@ def test_coverage_weighted_training_selects_on_the_weighted_error(dataset, tmp_p
 def test_coverage_weight_power_out_of_range_is_refused(power):
     with pytest.raises(ValueError, match="coverage_weight_power"):
         TrainConfig(coverage_weight_power=power)
+
+
+def test_blurred_loss_adds_the_blurred_residual_and_selects_on_it(dataset, tmp_path):
+    """--loss-blur-weight W: each sample's error is its MSE + W x the MSE of its residual through the
+    blur, in training and in the held-out objective the best checkpoint is chosen on."""
+    from pixelai.image_blur import GaussianBlur
+    from pixelai.training import evaluate
+
+    model = ConvDecoder(np.full(4, -1.0), np.full(4, 1.0)).eval()
+    angles, images = torch.zeros(3, 4), torch.rand(3, 1, 56, 80)
+    blur = GaussianBlur(2.0)
+    with torch.no_grad():
+        residual = model(angles) - images
+    expected = residual.square().mean() + 5.0 * blur(residual).square().mean()
+    assert evaluate(model, angles, images, blur=blur, blur_weight=5.0) == pytest.approx(float(expected), rel=1e-5)
+    assert blur(residual).square().mean() < 0.5 * residual.square().mean()  # the blur drops the noise's fine detail
+
+    cfg = TrainConfig(**{**CFG, "max_steps": 20}, loss_blur_weight=5.0)
+    summary = train(dataset, tmp_path / "blurred", cfg, show_progress=False)
+    hist = json.loads((tmp_path / "blurred" / "history.json").read_text())
+    assert len(hist["test_objective"]) == len(hist["test"]) == 2
+    assert all(o > t for o, t in zip(hist["test_objective"], hist["test"]))  # the objective holds the MSE and more
+    assert summary["best_test_objective"] == pytest.approx(min(hist["test_objective"]))
+    assert hist["step"][int(np.argmin(hist["test_objective"]))] == summary["best_step"]
+    plain = tmp_path / "plain"  # the term reaches the gradient: the same seed without it ends elsewhere
+    train(dataset, plain, TrainConfig(**{**CFG, "max_steps": 20}), show_progress=False)
+    a = torch.load(tmp_path / "blurred" / "last.pt", weights_only=True)["model"]
+    b = torch.load(plain / "last.pt", weights_only=True)["model"]
+    assert not all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="Expected to resume"):  # a run of another loss does not resume this one
+        train(dataset, tmp_path / "blurred", TrainConfig(**{**CFG, "max_steps": 30}, loss_blur_weight=2.0),
+              show_progress=False)
+
+
+@pytest.mark.parametrize("bad", [dict(loss_blur_weight=-1.0), dict(loss_blur_weight=float("nan")),
+                                 dict(loss_blur=0.0), dict(loss_blur=float("inf"))])
+def test_bad_loss_blur_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="loss_blur"):
+        TrainConfig(**bad)
