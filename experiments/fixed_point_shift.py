@@ -61,10 +61,10 @@ def clean_views(cores: np.ndarray) -> np.ndarray:
         return np.array([world.reset(q) for q in np.asarray(cores, dtype=np.float64)], dtype=np.float32)
 
 
-def noise_split(checkpoint, cores: np.ndarray, views: np.ndarray, clean: np.ndarray, blur: float) -> dict:
-    """Mean |delta| per joint (deg) of the decoder's part (clean - g) and the noise's part (views - clean)."""
+def noise_split(checkpoint, cores: np.ndarray, total: np.ndarray, clean: np.ndarray, blur: float) -> dict:
+    """Mean |delta| per joint (deg) of the decoder's part (clean - g) and the noise's part (the rest
+    of total, core_shifts (C, n) at the benchmark's views)."""
     decoder = core_shifts(checkpoint, cores, clean, blur)
-    total = core_shifts(checkpoint, cores, views, blur)
     return {"decoder": np.abs(decoder).mean(axis=0), "noise": np.abs(total - decoder).mean(axis=0)}
 
 
@@ -100,14 +100,14 @@ def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None, 
     report = {"seeds": seeds, "blur": blur, "cores": sets[seeds[0]].config.n_cores, "checkpoints": {}}
     clean = {seed: clean_views(ts.cores) for seed, ts in sets.items()} if split else {}
     for path in checkpoints:
-        per_seed = np.array([np.abs(core_shifts(path, ts.cores, ts.core_images, blur)).mean(axis=0)
-                             for ts in sets.values()])
+        shifts = {seed: core_shifts(path, ts.cores, ts.core_images, blur) for seed, ts in sets.items()}
+        per_seed = np.array([np.abs(shift).mean(axis=0) for shift in shifts.values()])
         entry = over_seeds(seeds, per_seed)
         report["checkpoints"][str(path)] = entry
         print(f"{path}: mean |shift| at each seed's {report['cores']} cores (deg, {', '.join(JOINT_NAMES)})")
         print_over_seeds(entry, per_seed)
         if split:
-            parts = [noise_split(path, ts.cores, ts.core_images, clean[seed], blur) for seed, ts in sets.items()]
+            parts = [noise_split(path, ts.cores, shifts[seed], clean[seed], blur) for seed, ts in sets.items()]
             entry["split"] = {part: over_seeds(seeds, np.array([p[part] for p in parts]))
                               for part in ("decoder", "noise")}
             _print_split(f"mean over {len(seeds)} seeds",
@@ -177,7 +177,7 @@ def main(argv=None) -> dict:
         print(f"{path}: mean |shift| at the {len(cores)} cores (deg) " +
               " / ".join(f"{v:.3f}" for v in mean_abs) + f" ({', '.join(JOINT_NAMES)})")
         if clean is not None:
-            split = noise_split(path, cores, views, clean, args.blur)
+            split = noise_split(path, cores, shifts[path], clean, args.blur)
             report.setdefault("split", {})[str(path)] = {
                 part: {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, split[part])} for part in split}
             _print_split("split", split)

@@ -143,14 +143,25 @@ def evaluate(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, bat
     """Mean squared error per pixel, in eval mode; with weights (N,), the weighted mean of the
     samples' errors; with blur and blur_weight, each sample's error is _per_sample_mse's (the MSE
     plus blur_weight x the blurred residual's)."""
+    return evaluate_terms(model, angles, images, batch, weights, blur, blur_weight)[1]
+
+
+@torch.no_grad()
+def evaluate_terms(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, batch: int = 500,
+                   weights: torch.Tensor | None = None, blur: GaussianBlur | None = None,
+                   blur_weight: float = 0.0) -> tuple[float, float]:
+    """(plain MSE, evaluate's error with these options), from one pass over the samples."""
     was_training = model.training
     model.eval()
-    total = 0.0
+    plain, total = 0.0, 0.0
     for i in range(0, len(angles), batch):
-        err = _per_sample_mse(model(angles[i:i + batch]), images[i:i + batch], blur, blur_weight)
+        pred, target = model(angles[i:i + batch]), images[i:i + batch]
+        mse = _per_sample_mse(pred, target)
+        err = mse if blur is None or blur_weight == 0 else _per_sample_mse(pred, target, blur, blur_weight)
+        plain += mse.sum().item()
         total += (err if weights is None else err * weights[i:i + batch]).sum().item()
     model.train(was_training)
-    return total / (len(angles) if weights is None else weights.sum().item())
+    return plain / len(angles), total / (len(angles) if weights is None else weights.sum().item())
 
 
 def _fixed_point_loss(model: ConvDecoder, angles: torch.Tensor, images: torch.Tensor, cfg: TrainConfig,
@@ -331,13 +342,12 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
             running.append(loss.item())
             bar.update()
             if step % cfg.eval_every == 0:
-                test = evaluate(model, xt, yt)
+                test, objective = evaluate_terms(model, xt, yt, weights=wt if weighted else None, blur=blur,
+                                                 blur_weight=cfg.loss_blur_weight)
                 history["step"].append(step)
                 history["train"].append(float(np.mean(running)))
                 history["test"].append(test)
                 running = []
-                objective = (evaluate(model, xt, yt, weights=wt if weighted else None, blur=blur,
-                                      blur_weight=cfg.loss_blur_weight) if weighted or blurred else test)
                 extra = {}
                 if fixed_point:
                     penalty, shift = evaluate_fixed_point(model, xt[fp_rows], yt[fp_rows], cfg)
