@@ -37,6 +37,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pixelai.atomic_io import atomic_text  # noqa: E402
+from pixelai.benchmark.cli import parse_model_options  # noqa: E402
 from pixelai.constants import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
 from pixelai.fixed_point_loss import fixed_point_shift  # noqa: E402
 from pixelai.free_energy import jacobian_forward  # noqa: E402
@@ -135,11 +136,7 @@ def main(argv=None) -> dict:
     if unknown:
         raise SystemExit(f"Expected model names from {available_forward_models()}; got {unknown}")
     options = {name: {} for name in args.models}
-    for text in args.model_option:
-        name, sep, rest = text.partition(":")
-        key, eq, value = rest.partition("=")
-        if not (sep and eq and key) or name not in options:
-            raise SystemExit(f"Expected --model-option MODEL:KEY=VALUE with MODEL among {args.models}; got {text!r}")
+    for name, key, value in parse_model_options(args.model_option, args.models):
         options[name][key] = value
     if not 1 <= args.cores <= 50:
         raise SystemExit(f"Expected --cores in [1, 50]; got {args.cores}")

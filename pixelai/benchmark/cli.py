@@ -99,6 +99,18 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def parse_model_options(texts, models) -> list[tuple[str, str, str]]:
+    """(model, key, value) of each --model-option text MODEL:KEY=VALUE, MODEL among `models`."""
+    options = []
+    for text in texts:
+        model, sep, rest = text.partition(":")
+        key, eq, value = rest.partition("=")
+        if not (sep and eq and key) or model not in models:
+            raise SystemExit(f"Expected --model-option MODEL:KEY=VALUE with MODEL among {list(models)}; got {text!r}")
+        options.append((model, key, value))
+    return options
+
+
 def config_from_args(args):
     from ..registry import available_forward_models
     from .run import BenchmarkConfig
@@ -108,13 +120,7 @@ def config_from_args(args):
     if unknown:
         raise SystemExit(f"Expected model names from {available_forward_models()}; got {unknown}")
 
-    options = []
-    for text in args.model_option:
-        model, sep, rest = text.partition(":")
-        key, eq, value = rest.partition("=")
-        if not (sep and eq and key) or model not in args.models:
-            raise SystemExit(f"Expected --model-option MODEL:KEY=VALUE with MODEL among {args.models}; got {text!r}")
-        options.append((model, key, value))
+    options = parse_model_options(args.model_option, args.models)
 
     blur = args.perception_blur
     if blur is not None:
