@@ -1,6 +1,7 @@
 # One-command entry points. Each creates (or reuses) .venv and installs the project into it.
-# On a CPU-only machine the pinned CPU wheel of torch is installed first (TORCH_PIN=torch==2.13.0);
-# set TORCH_PIN= (empty) to let pip choose.
+# torch is installed first as TORCH_PIN (torch==2.13.0; a torch already in .venv that satisfies it
+# is kept); set TORCH_PIN= (empty) to let pip choose. The install runs once per pyproject.toml:
+# `make clean` before changing TORCH_PIN.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_PIN ?= torch==2.13.0
@@ -18,6 +19,9 @@ $(BIN)/.installed: pyproject.toml
 install: $(BIN)/.installed
 
 demo: install
+	$(BIN)/python experiments/compare_models.py --quick $(ARGS)
+
+benchmark: install
 	$(BIN)/python experiments/compare_models.py $(ARGS)
 
 test: install

@@ -1,7 +1,7 @@
 """The benchmark's action on the trials of chosen cores, with some settings changed: a quick A/B.
 
     python experiments/action_on_cores.py --trials results/s14_width1_lowcov_full --cores 3 21 36 39 46 42 \
-        [--level 2] [--model decoder] [--model-option decoder:path=runs/mine/best.pt] \
+        [--level 2] [--model decoder] [--model-option path=runs/mine/best.pt] \
         [--set action_blur=8 action_blur_when_still=20 ...] [--out F.json]
 
 Runs one chunk of the benchmark's action (pixelai.benchmark.run's own chunk runner, so each
@@ -102,6 +102,8 @@ def main(argv=None) -> dict:
     path = args.trials / "trials.npz"
     if not path.is_file():
         raise SystemExit(f"Expected a results directory with trials.npz; got {args.trials}")
+    if any("=" not in text for text in args.model_option):
+        raise SystemExit(f"Expected --model-option KEY=VALUE (an option of --model); got {args.model_option}")
     options = dict(text.split("=", 1) for text in args.model_option)
     report = run_cores(TrialSet.load(path), args.cores, args.level, args.model, options, parse_settings(args.set))
     for core, r in report["cores"].items():

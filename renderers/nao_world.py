@@ -13,7 +13,7 @@ from .camera import CAMERA_LINK, CameraSpec
 STANDARD_RESOLUTION = (160, 120)
 """(width, height) of the project's internal renders: the dataset of the shipped decoder and the
 benchmark both use it. Chosen by `benchmarks/render_resolution.py`: its 80x60 observation differs
-from the 640x480 one by a fraction of a grey level on average, at about 1/15 of the cost."""
+from the 640x480 one by a fraction of a grey level on average, at about 1/13 of the cost."""
 
 SUPPORTED_RESOLUTIONS = ((640, 480), (320, 240), (160, 120), (80, 60))
 BACKGROUND_GREY = 155
