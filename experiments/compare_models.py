@@ -1,7 +1,7 @@
 """The main job: the paper's benchmark with the learned decoder and the analytic silhouette model.
 
     python experiments/compare_models.py            # full benchmark, both built-in models
-    python experiments/compare_models.py --quick    # a minute or two
+    python experiments/compare_models.py --quick    # 4 cores x 2 tests: about 3 min on 2 cores
     python experiments/compare_models.py --help     # every option
 
 Both models run perception and action on the same trials; the side-by-side table is printed and

@@ -317,8 +317,20 @@ def test_results_directory_is_complete(reduced_run):
     assert len(rows) == 1 + 2 * 2 * 2 * 6  # models x tasks x levels x trials
     prov = json.loads((out / "config.json").read_text())
     assert prov["seed"] == 0 and "commit" in prov and "machine" in prov
-    assert "paper (Gazebo)" in (out / "summary.md").read_text()
+    text = (out / "summary.md").read_text()
+    assert "paper (Gazebo)" in text
+    assert "**A reduced run** (3 cores (full: 50), 2 tests per core (full: 10), at most 60 perception steps " \
+           "(full: 5000), at most 400 action steps (full: 1500))" in text
     assert not list(out.rglob("*.tmp*"))
+
+
+def test_the_full_benchmark_is_not_called_reduced():
+    from pixelai.benchmark.report import _reduced
+
+    full = json.loads(json.dumps(BenchmarkConfig().to_json()))
+    assert _reduced(full) == ""
+    full["action_steps"] = 1499
+    assert _reduced(full) == "at most 1499 action steps (full: 1500)"
 
 
 def test_interrupted_run_resumes_to_the_same_result(reduced_run):

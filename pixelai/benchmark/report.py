@@ -13,6 +13,7 @@ from ..constants import JOINT_NAMES
 from .metrics import PAPER_TABLE2, SUCCESS_DEG, abs_error_deg, curve_stats
 from ..atomic_io import atomic_text
 from .run import BenchmarkConfig, iter_results, load_results, summarise
+from .trials import TrialConfig
 
 SHORT = ("ShoulderPitch", "ShoulderRoll", "ElbowYaw", "ElbowRoll")
 
@@ -41,11 +42,25 @@ def _fmt(stat) -> str:
     return f"{stat['mean']:.3f} ± {stat['std']:.3f}"
 
 
+def _reduced(config: dict) -> str:
+    """How a run's configuration falls short of the full benchmark ('' when it does not)."""
+    parts = [f"{config['trials'][key]} {label} (full: {getattr(TrialConfig, key)})"
+             for key, label in (("n_cores", "cores"), ("tests_per_core", "tests per core"))
+             if config["trials"][key] < getattr(TrialConfig, key)]
+    parts += [f"at most {config[key]} {key.split('_')[0]} steps (full: {getattr(BenchmarkConfig, key)})"
+              for key in ("perception_steps", "action_steps") if config[key] < getattr(BenchmarkConfig, key)]
+    return ", ".join(parts)
+
+
 def markdown(summary: dict) -> str:
     lines = ["# PixelAI benchmark", ""]
     prov = summary["provenance"]
     lines += [f"commit `{prov['commit'][:12]}`, seed {prov['seed']}, {prov['machine']}, "
               f"{prov['cpu_count']} CPUs, torch {prov['torch']}", ""]
+    reduced = _reduced(prov["config"])
+    if reduced:
+        lines += [f"**A reduced run** ({reduced}): its figures are not comparable with the paper's or the "
+                  "full benchmark's.", ""]
     res = summary["results"]
     perception = [(m, lvl, s) for m, t in res.items() for lvl, s in t.get("perception", {}).items()]
     if perception:
