@@ -38,14 +38,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.cli import parse_model_options  # noqa: E402
-from pixelai.constants import JOINT_LIMITS, JOINT_NAMES  # noqa: E402
+from pixelai.constants import IMAGE_SHAPE, JOINT_NAMES  # noqa: E402
 from pixelai.fixed_point_loss import fixed_point_shift  # noqa: E402
 from pixelai.free_energy import jacobian_forward  # noqa: E402
 from pixelai.image_blur import GaussianBlur  # noqa: E402
 from pixelai.registry import available_forward_models, load_forward_model  # noqa: E402
+from renderers.nao_world import NaoWorld  # noqa: E402  (PyBullet is imported only by a world's client)
 
-_LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
-_UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
+_LOWER, _UPPER = NaoWorld.lower, NaoWorld.upper
 
 
 def world_jacobian(cores: np.ndarray, step: float) -> torch.Tensor:
@@ -80,7 +80,7 @@ def smoothed_views(cores: np.ndarray, radius: float, *, seed: int, samples: int 
 
 def jacobian_error(jac: torch.Tensor, world: torch.Tensor, *, blur: float) -> dict:
     """Per core and joint (C, n): 'relative', |B (jac - world)| / |B world|, and 'cosine' between
-    B jac and B world, for jac and world (C, P, n) with P = 56 * 80 and B the Gaussian blur of
+    B jac and B world, for jac and world (C, P, n) with P = 56 * 80 pixels and B the Gaussian blur of
     std `blur` pixels (0: none)."""
     if jac.shape != world.shape:
         raise ValueError(f"Expected the model's and the world's Jacobians of one shape; got {tuple(jac.shape)} "
@@ -88,7 +88,7 @@ def jacobian_error(jac: torch.Tensor, world: torch.Tensor, *, blur: float) -> di
     jac, world = jac.double(), world.double()
     if blur:
         smooth = GaussianBlur(blur)
-        jac, world = smooth.jacobian(jac, (1, 56, 80)), smooth.jacobian(world, (1, 56, 80))
+        jac, world = smooth.jacobian(jac, (1, *IMAGE_SHAPE)), smooth.jacobian(world, (1, *IMAGE_SHAPE))
     norm = world.norm(dim=1)
     if (norm == 0).any():
         raise ValueError("Expected every joint to move the world's view at every core; got a zero column "
