@@ -1,4 +1,4 @@
-"""The ``pixelai`` command line: make-dataset, train, benchmark."""
+"""The ``pixelai`` command line: make-dataset, select-views, train, benchmark."""
 
 from __future__ import annotations
 
@@ -22,6 +22,28 @@ def _make_dataset(args) -> int:
     data = make_dataset(cfg, show_progress=not args.quiet)
     path = save_dataset(data, args.out)
     print(f"saved {len(data['angles'])} samples {data['provenance']['counts']} to {path}")
+    return 0
+
+
+def _select_views(args) -> int:
+    import hashlib
+
+    from .conv_decoder import ConvDecoder
+    from .data import load_dataset, save_dataset
+    from .hard_views import fixed_point_scores, select_hard_views
+
+    data = load_dataset(args.dataset)
+    model = ConvDecoder.from_checkpoint(args.checkpoint, map_location=args.device or "cpu").eval()
+    scores = fixed_point_scores(model, data["angles"], data["images"], blur=args.blur, batch=args.batch,
+                                show_progress=not args.quiet)
+    digest = hashlib.sha256(Path(args.checkpoint).read_bytes()).hexdigest()
+    subset = select_hard_views(data, scores, fraction=args.fraction, selection={
+        "source": str(args.dataset), "checkpoint": str(args.checkpoint), "checkpoint_sha256": digest,
+        "blur": args.blur, "score": "sum over joints of |fixed-point shift| (deg)"})
+    path = save_dataset(subset, args.out)
+    sel = subset["provenance"]["selection"]
+    print(f"saved the {sel['kept']} of {sel['pool']} samples scoring at least {sel['threshold_score_deg']:.3f} deg "
+          f"(mean {sel['mean_score_deg']['kept']:.3f} against the pool's {sel['mean_score_deg']['pool']:.3f}) to {path}")
     return 0
 
 
@@ -75,6 +97,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "cores from (default: %(default)s)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_make_dataset)
+
+    v = sub.add_parser("select-views", help="keep the views where a decoder's perception would err the most",
+                       description="Score every sample of a dataset by the decoder's linearised fixed-point shift "
+                                   "there (the sum over the joints of |delta|, deg: where perception would settle "
+                                   "from the true pose, pixelai/fixed_point_loss.py) and save the highest-scoring "
+                                   "share as a dataset, for training on the views the decoder serves worst.")
+    v.add_argument("--dataset", required=True, help="the pool: a dataset from make-dataset")
+    v.add_argument("--checkpoint", required=True, help="the ConvDecoder checkpoint that scores the views")
+    v.add_argument("--fraction", type=float, default=0.25, help="share of the pool to keep (default: %(default)s)")
+    v.add_argument("--blur", type=float, default=2.0,
+                   help="std (pixels) of perception's error blur in the shift (the benchmark's decoder default; "
+                        "default: %(default)s)")
+    v.add_argument("--batch", type=int, default=250, help="poses per Jacobian batch (default: %(default)s)")
+    v.add_argument("--device", default=None, help="cpu or cuda (default: cpu)")
+    v.add_argument("--out", required=True, help="output .npz")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_select_views)
 
     t = sub.add_parser("train", help="train the convolutional decoder (resumable)",
                        description="Train the ConvDecoder with the paper's recipe. Rerunning with the same --out "
