@@ -17,13 +17,14 @@ import torch
 from tqdm import tqdm
 
 from .fixed_point_loss import fixed_point_shift
+from .free_energy import jacobian_forward
 
 
 def fixed_point_scores(model, angles: np.ndarray, images: np.ndarray, *, blur: float = 2.0, batch: int = 250,
                        show_progress: bool = True) -> np.ndarray:
     """(N,) float64: sum over the joints of |delta| (deg) at each sample.
 
-    model: a ConvDecoder (its `jacobian`); angles: (N, n) rad; images: (N, 1, 56, 80) float in [0, 1],
+    model: a ForwardModel (a ConvDecoder's own `jacobian` is used); angles: (N, n) rad; images: (N, 1, 56, 80) float in [0, 1],
     the views at those poses; blur: perception's error blur (pixels, 0: none)."""
     if angles.ndim != 2 or images.ndim != 4 or len(angles) != len(images):
         raise ValueError(f"Expected angles (N, n) and images (N, 1, H, W) of one N; got {angles.shape} and {images.shape}")
@@ -33,7 +34,7 @@ def fixed_point_scores(model, angles: np.ndarray, images: np.ndarray, *, blur: f
     with torch.no_grad():
         for start in tqdm(range(0, len(angles), batch), desc="fixed-point shifts", disable=not show_progress):
             q = torch.as_tensor(angles[start:start + batch], dtype=torch.float32, device=model.device)
-            g, jac = model.jacobian(q)
+            g, jac = jacobian_forward(model, q)
             x = torch.as_tensor(images[start:start + batch], dtype=torch.float64, device=model.device)
             delta = fixed_point_shift(jac.double(), x - g.double().reshape(x.shape), blur=blur)
             scores[start:start + len(q)] = np.degrees(delta.abs().sum(dim=1).cpu().numpy())

@@ -12,6 +12,7 @@ from pixelai.fixed_point_loss import fixed_point_shift
 from pixelai.hard_views import fixed_point_scores, select_hard_views
 
 from .test_training import dataset  # noqa: F401  (the synthetic blob dataset fixture)
+from .toy_models import LinearModel
 
 JMIN = [JOINT_LIMITS[n][0] for n in JOINT_NAMES]
 JMAX = [JOINT_LIMITS[n][1] for n in JOINT_NAMES]
@@ -37,6 +38,16 @@ def test_scores_are_the_summed_fixed_point_shift_in_degrees(dataset):  # noqa: F
         fixed_point_scores(model, angles, images[:6], show_progress=False)
     with pytest.raises(ValueError, match="batch"):
         fixed_point_scores(model, angles, images, batch=0, show_progress=False)
+
+
+def test_a_view_moved_along_the_jacobian_scores_its_offset():
+    model = LinearModel(image_shape=(8, 10))  # no jacobian of its own: forward-mode AD
+    q = np.array([[0.1, -0.2], [0.0, 0.1], [-0.1, 0.05]])
+    offsets = np.radians([[0.5, -1.0], [2.0, 0.0], [-0.25, 0.25]])
+    images = model(torch.as_tensor(q + offsets)).numpy()  # the view of q + offset, exact for a linear g
+    scores = fixed_point_scores(model, q, images, blur=0.0, show_progress=False)
+    # Levenberg-Marquardt damping 1e-3 of the diagonal shortens the step by about 0.1 %
+    np.testing.assert_allclose(scores, np.degrees(np.abs(offsets).sum(1)), rtol=3e-3)
 
 
 def test_selection_keeps_the_top_share_in_order(dataset):  # noqa: F811
