@@ -24,8 +24,9 @@ def fixed_point_scores(model, angles: np.ndarray, images: np.ndarray, *, blur: f
                        show_progress: bool = True) -> np.ndarray:
     """(N,) float64: sum over the joints of |delta| (deg) at each sample.
 
-    model: a ForwardModel (a ConvDecoder's own `jacobian` is used); angles: (N, n) rad; images: (N, 1, 56, 80) float in [0, 1],
-    the views at those poses; blur: perception's error blur (pixels, 0: none)."""
+    model: a ForwardModel (a ConvDecoder's own `jacobian` is used); angles: (N, n) rad; images:
+    (N, 1, H, W) float in [0, 1], the views at those poses, of the model's image shape; blur:
+    perception's error blur (pixels, 0: none)."""
     if angles.ndim != 2 or images.ndim != 4 or len(angles) != len(images):
         raise ValueError(f"Expected angles (N, n) and images (N, 1, H, W) of one N; got {angles.shape} and {images.shape}")
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
@@ -36,6 +37,8 @@ def fixed_point_scores(model, angles: np.ndarray, images: np.ndarray, *, blur: f
             q = torch.as_tensor(angles[start:start + batch], dtype=torch.float32, device=model.device)
             g, jac = jacobian_forward(model, q)
             x = torch.as_tensor(images[start:start + batch], dtype=torch.float64, device=model.device)
+            if g.shape[1:].numel() != x.shape[1:].numel():
+                raise ValueError(f"Expected images of the model's {g.shape[1:].numel()} pixels; got shape {tuple(x.shape[1:])}")
             delta = fixed_point_shift(jac.double(), x - g.double().reshape(x.shape), blur=blur)
             scores[start:start + len(q)] = np.degrees(delta.abs().sum(dim=1).cpu().numpy())
     return scores

@@ -48,6 +48,8 @@ def test_a_view_moved_along_the_jacobian_scores_its_offset():
     scores = fixed_point_scores(model, q, images, blur=0.0, show_progress=False)
     # Levenberg-Marquardt damping 1e-3 of the diagonal shortens the step by about 0.1 %
     np.testing.assert_allclose(scores, np.degrees(np.abs(offsets).sum(1)), rtol=3e-3)
+    with pytest.raises(ValueError, match="model's 80 pixels"):
+        fixed_point_scores(model, q, images[:, :, :4], show_progress=False)
 
 
 def test_selection_keeps_the_top_share_in_order(dataset):  # noqa: F811
