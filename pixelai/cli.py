@@ -25,6 +25,14 @@ def _make_dataset(args) -> int:
     return 0
 
 
+def _share(text: str) -> float:
+    """argparse type of a share in (0, 1], checked before any long work starts."""
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"Expected 0 < fraction <= 1; got {text}")
+    return value
+
+
 def _select_views(args) -> int:
     import hashlib
 
@@ -105,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "share as a dataset, for training on the views the decoder serves worst.")
     v.add_argument("--dataset", required=True, help="the pool: a dataset from make-dataset")
     v.add_argument("--checkpoint", required=True, help="the ConvDecoder checkpoint that scores the views")
-    v.add_argument("--fraction", type=float, default=0.25, help="share of the pool to keep (default: %(default)s)")
+    v.add_argument("--fraction", type=_share, default=0.25, help="share of the pool to keep (default: %(default)s)")
     v.add_argument("--blur", type=float, default=2.0,
                    help="std (pixels) of perception's error blur in the shift (the benchmark's decoder default; "
                         "default: %(default)s)")

@@ -87,3 +87,7 @@ def test_command_writes_a_trainable_subset(dataset, tmp_path, capsys):  # noqa: 
     sel = subset["provenance"]["selection"]
     assert sel["blur"] == 2.0 and len(sel["checkpoint_sha256"]) == 64
     assert sel["mean_score_deg"]["kept"] > sel["mean_score_deg"]["pool"]
+    with pytest.raises(SystemExit):  # refused before the views are scored
+        main(["select-views", "--dataset", str(dataset), "--checkpoint", str(ckpt), "--fraction", "1.5",
+              "--out", str(tmp_path / "no.npz")])
+    assert "Expected 0 < fraction <= 1" in capsys.readouterr().err and not (tmp_path / "no.npz").exists()
