@@ -25,7 +25,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
 from .image_blur import GaussianBlur
 from .inference_params import InferenceParams, nonnegative, nonnegative_int
 from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
-                         eval_mode, gradient_scale, joint_bounds, perceive)
+                         eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 
 
 @dataclass
@@ -208,6 +208,7 @@ class ActiveInferenceAgent:
         self.jacobian_tol = jacobian_tol
         self.max_step = max_step
         self.model = model
+        self._engine, self._observe = sensory_form(model)
         self.params = params
         self.gradient_space = params.gradient_space if gradient_space is None else gradient_space
         self.clamp_to_limits = clamp_to_limits
@@ -235,6 +236,8 @@ class ActiveInferenceAgent:
             like = mu0[:1] if goal_batch == 1 else mu0
             goal = check_images(self.model, goal, like, name="goal")
             goal = goal.expand(mu0.shape[0], *goal.shape[1:])
+            if self._observe is not None:
+                goal = self._observe(goal)
         batch = mu0.shape[0]
         self.mu, self.a, self.goal = mu0.clone(), torch.zeros_like(mu0), goal
         self.sigma_v = torch.full((batch,), self.params.sigma_v, dtype=mu0.dtype, device=mu0.device)
@@ -263,6 +266,8 @@ class ActiveInferenceAgent:
         batch = self.mu.shape[0]
         if self.reperceive_when_still:
             self._reperceive(x_all)
+        if self._observe is not None:
+            x_all = self._observe(x_all)
         rows = None if not bool(self.failed.any()) else (~self.failed).nonzero().flatten()
 
         def live(v):
@@ -272,13 +277,13 @@ class ActiveInferenceAgent:
         goal_error = None if self.goal is None else visual_error.clone()
         if rows is None or rows.numel() > 0:
             mu, a, x, goal = live(self.mu), live(self.a), live(x_all), live(self.goal)
-            with eval_mode(self.model):
+            with eval_mode(self._engine):
                 reuse = self.method == "newton" and self.jacobian_tol > 0
                 if self.method == "newton" and not reuse:
-                    g, jac = jacobian_forward(self.model, mu)
+                    g, jac = jacobian_forward(self._engine, mu)
                     g = g.reshape(x.shape)
                 else:
-                    leaf, g = predict_with_graph(self.model, mu)
+                    leaf, g = predict_with_graph(self._engine, mu)
                     jac = self._metric_jacobian(mu, rows) if reuse else None
                 if t == 0:
                     check_prediction(g, x, name="observation")
@@ -429,13 +434,13 @@ class ActiveInferenceAgent:
     def _metric_jacobian(self, mu: torch.Tensor, rows) -> torch.Tensor:
         """The metric's J (b, P, n) for the live rows, taken afresh where stale (see jacobian_tol)."""
         if self._jac is None:
-            self._jac, self._jac_at = jacobian_forward(self.model, mu)[1], mu.detach().clone()
+            self._jac, self._jac_at = jacobian_forward(self._engine, mu)[1], mu.detach().clone()
             return self._jac
         ids = torch.arange(mu.shape[0], device=mu.device) if rows is None else rows
         stale = (mu.detach() - self._jac_at[ids]).abs().amax(dim=1) > self.jacobian_tol
         if bool(stale.any()):
             self._jac, self._jac_at = self._jac.clone(), self._jac_at.clone()
-            self._jac[ids[stale]] = jacobian_forward(self.model, mu[stale])[1]
+            self._jac[ids[stale]] = jacobian_forward(self._engine, mu[stale])[1]
             self._jac_at[ids[stale]] = mu[stale].detach()
         return self._jac[ids]
 

@@ -125,6 +125,16 @@ def check_prediction(g: torch.Tensor, x: torch.Tensor, *, name: str = "images") 
         raise ValueError(f"Expected {name} shaped like the model's prediction {tuple(g.shape)}; got {tuple(x.shape)}")
 
 
+def sensory_form(model):
+    """(module, observe): what the engine differentiates and what maps an observation (B, 1, H, W)
+    into its output's space. A model with a `likelihood` (FusedModel) is compared with the camera
+    through it; any other model is its own, and observe is None (observations as they are)."""
+    likelihood = getattr(model, "likelihood", None)
+    if likelihood is None:
+        return model, None
+    return likelihood, likelihood.observe
+
+
 def joint_bounds(model, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(lower, upper), each (n,), from JOINT_LIMITS for model.joint_names (unknown names: +-inf)."""
     limits = [JOINT_LIMITS.get(name, (-math.inf, math.inf)) for name in model.joint_names]
@@ -176,7 +186,8 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
              method: str = "gradient", error_blur: float = 0.0) -> PerceptionResult:
     """Batched perceptual inference: `steps` Euler steps of mu_dot = K dg/dmu^T e_v / Sigma_v.
 
-    model: a ForwardModel (any module with joint_names mapping (B, n) rad to (B, C, H, W)).
+    model: a ForwardModel (any module with joint_names mapping (B, n) rad to (B, C, H, W)); one
+        with a `likelihood` (FusedModel) is compared with the images through it (sensory_form).
     images: (B, 1, H, W) observations in [0, 1]; mu0: (B, n) initial belief (rad). Runs on
     mu0's device; images are moved there. Sigma_v adapts once per trial (params.gamma).
     history: also return mu_history (T, B, n) and error_history (T, B).
@@ -214,6 +225,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     bounds = joint_bounds(model, mu0) if clamp_to_limits else None
     batch, n = mu0.shape
     dev = mu0.device
+    model, observe = sensory_form(model)
+    if observe is not None:
+        x_all = observe(x_all)
 
     out_mu = mu0.clone()
     out_steps = torch.full((batch,), steps, dtype=torch.long, device=dev)

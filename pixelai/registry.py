@@ -16,6 +16,7 @@ ENTRY_POINT_GROUP = "pixelai.forward_models"
 BUILTIN_MODELS = {
     "decoder": "pixelai.conv_decoder:load_shipped_decoder",
     "silhouette": "renderers.silhouette_model:SilhouetteModel",
+    "fusion": "pixelai.fused_model:load_fusion",
 }
 
 

@@ -146,7 +146,7 @@ def _examples(out, cfg, trials, plots, plt) -> None:
                              squeeze=False)
     row = 0
     for name in cfg.models:
-        model = load_forward_model(name).eval()
+        model = load_forward_model(name, **cfg.options_for(name)).eval()
         for lvl, i in picks:
             r = load_results(out, name, "perception", lvl)
             if r is None:

@@ -1,0 +1,161 @@
+"""Fusion of forward models: several models of one camera image, each an expert with its own precision.
+
+The likelihood is a product of experts, so the visual free energy is a sum (an extension of the
+paper's single g(mu), section 3.1):
+
+    F_g = sum_k p_k ||B_k (x - g_k(mu))||^2 / (2 Sigma_v)
+
+with p_k the relative precision of member k and B_k the Gaussian low-pass (std b_k pixels, 0:
+none) through which it sees its error. The engine minimises it unchanged: it differentiates the
+`likelihood` (a `FusedLikelihood`, the stacked channels sqrt(p_k) B_k g_k(mu), (B, K, H, W)) and
+compares it with the observation mapped the same way (`FusedLikelihood.observe`). Members of
+independent lineage (the learned decoder and the analytic silhouette) err at different views, so
+the fused fixed point lies closer to the truth than either's (experiments/fixed_point_shift.py
+--fusion measures it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+from .forward_model import ForwardModel
+from .free_energy import jacobian_forward
+from .image_blur import GaussianBlur
+
+DEFAULT_MEMBERS = ("decoder", "silhouette")
+DEFAULT_PRECISIONS = (1.0, 0.05)
+"""Half the inverse ratio of the members' mean squared residuals at the true poses of the tuning set
+(seed 1: 6.05e-5 for the width-2 decoder through its 2-px blur, 6.5e-4 for the silhouette), the
+best of 0.03 / 0.05 / 0.08 in its linearised fixed-point shift (docs/fusion.md)."""
+DEFAULT_BLURS = (2.0, 0.0)
+"""pixels: the decoder's benchmark perception blur; the silhouette sees its error unblurred."""
+DEFAULT_DECODER_OPTIONS = {"width": "2"}
+"""The default members' decoder, unless decoder options are given: the wider shipped one."""
+
+
+def _floats(values, name: str, count: int) -> tuple[float, ...]:
+    """A sequence of floats, or a comma-separated string of them (a command-line option)."""
+    if isinstance(values, str):
+        values = [v for v in values.split(",") if v.strip()]
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"Expected {name} as {count} numbers (a sequence or 'a,b,...'); got {values!r}") from None
+    if len(out) != count:
+        raise ValueError(f"Expected {name} with one value per member ({count}); got {len(out)}: {out}")
+    return out
+
+
+class FusedLikelihood(torch.nn.Module):
+    """The fused likelihood in the engine's terms: forward(mu (B, n) rad) -> (B, K, H, W), channel k
+    sqrt(p_k) B_k g_k(mu); `observe(x)` maps observations (B, 1, H, W) into the same channels;
+    `jacobian(mu)` gives the channels (B, K*H*W) and their exact dg/dmu (B, K*H*W, n) from each
+    member's own (jacobian_forward)."""
+
+    def __init__(self, members: Sequence[ForwardModel], precisions: Sequence[float], blurs: Sequence[float]):
+        super().__init__()
+        self.members = torch.nn.ModuleList(members)
+        self.joint_names = tuple(members[0].joint_names)
+        self.image_shape = tuple(members[0].image_shape)
+        self.precisions = tuple(precisions)
+        self.blurs = tuple(blurs)
+        self._filters = [GaussianBlur(b) if b > 0 else None for b in self.blurs]
+
+    @property
+    def device(self) -> torch.device:
+        return self.members[0].device
+
+    def _channel(self, k: int, image: torch.Tensor) -> torch.Tensor:
+        blur = self._filters[k]
+        return math.sqrt(self.precisions[k]) * (image if blur is None else blur(image))
+
+    def observe(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) observations -> (B, K, H, W), channel k sqrt(p_k) B_k x."""
+        return torch.cat([self._channel(k, x) for k in range(len(self.members))], dim=1)
+
+    def forward(self, mu: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self._channel(k, m(mu)) for k, m in enumerate(self.members)], dim=1)
+
+    def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        gs, jacs = [], []
+        for k, member in enumerate(self.members):
+            g, jac = jacobian_forward(member, mu)
+            blur, scale = self._filters[k], math.sqrt(self.precisions[k])
+            if blur is not None:
+                g, jac = blur(g.reshape(-1, 1, *self.image_shape)).flatten(1), blur.jacobian(jac, (1, *self.image_shape))
+            gs.append(scale * g)
+            jacs.append(scale * jac)
+        return torch.cat(gs, dim=1), torch.cat(jacs, dim=1)
+
+
+class FusedModel(ForwardModel):
+    """Forward models of one image fused in the likelihood (module docstring).
+
+    members: ForwardModels with the same joint_names and image_shape; precisions: p_k > 0, one
+    per member (relative: the engine's Sigma_v scales them all); blurs: b_k >= 0 pixels, one per
+    member. forward(mu (B, n) rad) -> (B, 1, 56, 80) in [0, 1]: the precision-weighted mean of the
+    members' predictions, the image the fusion expects (for plots); perception and action use
+    `likelihood`, the sum of the members' free energies.
+    """
+
+    def __init__(self, members: Sequence[ForwardModel], *, precisions: Sequence[float], blurs: Sequence[float]):
+        super().__init__()
+        members = list(members)
+        if not members or not all(isinstance(m, ForwardModel) for m in members):
+            raise ValueError(f"Expected one or more pixelai.ForwardModel members; got "
+                             f"{[type(m).__name__ for m in members]}")
+        for m in members[1:]:
+            if tuple(m.joint_names) != tuple(members[0].joint_names) or tuple(m.image_shape) != tuple(members[0].image_shape):
+                raise ValueError(f"Expected members of one joint_names and image_shape; got {tuple(members[0].joint_names)}, "
+                                 f"{tuple(members[0].image_shape)} and {tuple(m.joint_names)}, {tuple(m.image_shape)}")
+        precisions = _floats(precisions, "precisions", len(members))
+        blurs = _floats(blurs, "blurs", len(members))
+        if not all(math.isfinite(p) and p > 0 for p in precisions):
+            raise ValueError(f"Expected precisions > 0; got {precisions}")
+        if not all(math.isfinite(b) and b >= 0 for b in blurs):
+            raise ValueError(f"Expected blurs >= 0 (pixels); got {blurs}")
+        self.joint_names = tuple(members[0].joint_names)
+        self.image_shape = tuple(members[0].image_shape)
+        self.likelihood = FusedLikelihood(members, precisions, blurs)
+
+    @property
+    def members(self) -> torch.nn.ModuleList:
+        return self.likelihood.members
+
+    def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        weights = self.likelihood.precisions
+        total = sum(w * m(mu) for w, m in zip(weights, self.members))
+        return total / sum(weights)
+
+
+def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=None, blurs=None,
+                **member_options) -> FusedModel:
+    """The registry's "fusion": the named forward models (default: the decoder and the silhouette)
+    fused with `precisions` and `blurs` (sequences or 'a,b' strings; default DEFAULT_PRECISIONS and
+    DEFAULT_BLURS for the default members, else 1 and 0 each). member_options "NAME.KEY": VALUE go
+    to load_forward_model(NAME, KEY=VALUE), e.g. {"decoder.path": "runs/x/best.pt"}; the default
+    members' decoder without any is the wider shipped one (DEFAULT_DECODER_OPTIONS)."""
+    from .registry import load_forward_model
+
+    names = [m.strip() for m in members.split(",")] if isinstance(members, str) else list(members)
+    if not names or any(not n or n == "fusion" for n in names):
+        raise ValueError(f"Expected members as forward model names other than 'fusion'; got {members!r}")
+    per_member: dict[str, dict] = {n: {} for n in names}
+    for key, value in member_options.items():
+        name, dot, option = key.partition(".")
+        if not dot or name not in per_member or not option:
+            raise ValueError(f"Expected fusion options 'precisions', 'blurs', 'members' or MEMBER.KEY with a member "
+                             f"in {names}; got {key!r}")
+        per_member[name][option] = value
+    default = tuple(names) == DEFAULT_MEMBERS
+    if default and not per_member["decoder"]:
+        per_member["decoder"] = dict(DEFAULT_DECODER_OPTIONS)
+    if precisions is None:
+        precisions = DEFAULT_PRECISIONS if default else [1.0] * len(names)
+    if blurs is None:
+        blurs = DEFAULT_BLURS if default else [0.0] * len(names)
+    models = [load_forward_model(n, **per_member[n]) for n in names]
+    return FusedModel(models, precisions=precisions, blurs=blurs)
