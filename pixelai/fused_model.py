@@ -10,8 +10,8 @@ none) through which it sees its error. The engine minimises it unchanged: it dif
 `likelihood` (a `FusedLikelihood`, the stacked channels sqrt(p_k) B_k g_k(mu), (B, K, H, W)) and
 compares it with the observation mapped the same way (`FusedLikelihood.observe`). Members of
 independent lineage (the learned decoder and the analytic silhouette) err at different views, so
-the fused fixed point lies closer to the truth than either's (experiments/fixed_point_shift.py
---fusion measures it).
+the fused fixed point lies closer to the truth than either's (experiments/fusion_shift.py
+measures it; docs/fusion.md).
 """
 
 from __future__ import annotations
@@ -26,10 +26,12 @@ from .free_energy import jacobian_forward
 from .image_blur import GaussianBlur
 
 DEFAULT_MEMBERS = ("decoder", "silhouette")
-DEFAULT_PRECISIONS = (1.0, 0.05)
-"""Half the inverse ratio of the members' mean squared residuals at the true poses of the tuning set
-(seed 1: 6.05e-5 for the width-2 decoder through its 2-px blur, 6.5e-4 for the silhouette), the
-best of 0.03 / 0.05 / 0.08 in its linearised fixed-point shift (docs/fusion.md)."""
+DEFAULT_PRECISIONS = (1.0, 0.1)
+"""The best of 0.02 / 0.05 / 0.1 / 0.2 for the silhouette in perception's mean MAE on the tuning set
+(seed 1, 50 cores x 2 tests, levels 1 and 2: `experiments/tune_params.py --model fusion
+--model-option precisions=1,P`, docs/fusion.md); about the inverse ratio of the members' mean
+squared residuals at the true poses (6.05e-5 for the width-2 decoder through its 2-px blur, 6.5e-4
+for the silhouette)."""
 DEFAULT_BLURS = (2.0, 0.0)
 """pixels: the decoder's benchmark perception blur; the silhouette sees its error unblurred."""
 DEFAULT_DECODER_OPTIONS = {"width": "2"}

@@ -23,7 +23,7 @@ class ConstantModel(ForwardModel):
 
 def test_builtins_listed():
     names = available_forward_models()
-    assert "decoder" in names and "silhouette" in names
+    assert "decoder" in names and "silhouette" in names and "fusion" in names
 
 
 def test_unknown_name_lists_known_ones():
