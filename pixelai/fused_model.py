@@ -34,6 +34,7 @@ squared residuals at the true poses (6.05e-5 for the width-2 decoder through its
 for the silhouette)."""
 DEFAULT_BLURS = (2.0, 0.0)
 """pixels: the decoder's benchmark perception blur; the silhouette sees its error unblurred."""
+DEFAULT_ADAPT = True
 DEFAULT_DECODER_OPTIONS = {"width": "2"}
 """The default members' decoder, unless decoder options are given: the wider shipped one."""
 
@@ -57,9 +58,11 @@ class FusedLikelihood(torch.nn.Module):
     `jacobian(mu)` gives the channels (B, K*H*W) and their exact dg/dmu (B, K*H*W, n) from each
     member's own (jacobian_forward)."""
 
-    def __init__(self, members: Sequence[ForwardModel], precisions: Sequence[float], blurs: Sequence[float]):
+    def __init__(self, members: Sequence[ForwardModel], precisions: Sequence[float], blurs: Sequence[float],
+                 adapt_precisions: bool = False):
         super().__init__()
         self.members = torch.nn.ModuleList(members)
+        self.adapt_precisions = adapt_precisions
         self.joint_names = tuple(members[0].joint_names)
         self.image_shape = tuple(members[0].image_shape)
         self.precisions = tuple(precisions)
@@ -81,6 +84,16 @@ class FusedLikelihood(torch.nn.Module):
     def forward(self, mu: torch.Tensor) -> torch.Tensor:
         return torch.cat([self._channel(k, m(mu)) for k, m in enumerate(self.members)], dim=1)
 
+    def channel_weights(self, e: torch.Tensor) -> torch.Tensor | None:
+        """With adapt_precisions, (B, K) weights on the channels of the error e (B, K, H, W) at a
+        settled belief: each member's precision re-estimated from its own error there, relative to
+        the channels' mean (mean_k mse_k / mse_k, so that p_k cancels and the overall scale stays),
+        as perceive's Newton update applies them; None without."""
+        if not self.adapt_precisions:
+            return None
+        mse = e.pow(2).flatten(2).mean(dim=2).clamp_min(torch.finfo(e.dtype).tiny)
+        return mse.mean(dim=1, keepdim=True) / mse
+
     def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         gs, jacs = [], []
         for k, member in enumerate(self.members):
@@ -98,12 +111,17 @@ class FusedModel(ForwardModel):
 
     members: ForwardModels with the same joint_names and image_shape; precisions: p_k > 0, one
     per member (relative: the engine's Sigma_v scales them all); blurs: b_k >= 0 pixels, one per
-    member. forward(mu (B, n) rad) -> (B, 1, 56, 80) in [0, 1]: the precision-weighted mean of the
-    members' predictions, the image the fusion expects (for plots); perception and action use
-    `likelihood`, the sum of the members' free energies.
+    member. adapt_precisions: once a trial's belief has settled under these precisions,
+    perception's Newton update re-estimates each member's there from its own error, p_k = 1 /
+    mean((B_k (x - g_k(mu)))^2) (its Sigma_k at the free energy's optimum), and settles again with
+    them: a member that fits a view badly counts less there (Newton only: the gradient update
+    refuses it; the action's own terms keep `precisions`). forward(mu (B, n) rad) -> (B, 1, 56, 80) in
+    [0, 1]: the precision-weighted mean of the members' predictions, the image the fusion expects
+    (for plots); perception and action use `likelihood`, the sum of the members' free energies.
     """
 
-    def __init__(self, members: Sequence[ForwardModel], *, precisions: Sequence[float], blurs: Sequence[float]):
+    def __init__(self, members: Sequence[ForwardModel], *, precisions: Sequence[float], blurs: Sequence[float],
+                 adapt_precisions: bool = False):
         super().__init__()
         members = list(members)
         if not members or not all(isinstance(m, ForwardModel) for m in members):
@@ -121,7 +139,9 @@ class FusedModel(ForwardModel):
             raise ValueError(f"Expected blurs >= 0 (pixels); got {blurs}")
         self.joint_names = tuple(members[0].joint_names)
         self.image_shape = tuple(members[0].image_shape)
-        self.likelihood = FusedLikelihood(members, precisions, blurs)
+        if not isinstance(adapt_precisions, bool):
+            raise ValueError(f"Expected adapt_precisions a bool; got {adapt_precisions!r}")
+        self.likelihood = FusedLikelihood(members, precisions, blurs, adapt_precisions)
 
     @property
     def members(self) -> torch.nn.ModuleList:
@@ -133,8 +153,18 @@ class FusedModel(ForwardModel):
         return total / sum(weights)
 
 
+def _flag(value, name: str) -> bool:
+    """A bool, or its command-line spelling (on/off, true/false, yes/no, 1/0)."""
+    if isinstance(value, bool):
+        return value
+    spelled = {"on": True, "true": True, "yes": True, "1": True, "off": False, "false": False, "no": False, "0": False}
+    if not isinstance(value, str) or value.strip().lower() not in spelled:
+        raise ValueError(f"Expected {name} on or off (a bool, or on/off, true/false, yes/no, 1/0); got {value!r}")
+    return spelled[value.strip().lower()]
+
+
 def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=None, blurs=None,
-                **member_options) -> FusedModel:
+                adapt_precisions=DEFAULT_ADAPT, **member_options) -> FusedModel:
     """The registry's "fusion": the named forward models (default: the decoder and the silhouette)
     fused with `precisions` and `blurs` (sequences or 'a,b' strings; default DEFAULT_PRECISIONS and
     DEFAULT_BLURS for the default members, else 1 and 0 each). member_options "NAME.KEY": VALUE go
@@ -160,4 +190,5 @@ def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=No
     if blurs is None:
         blurs = DEFAULT_BLURS if default else [0.0] * len(names)
     models = [load_forward_model(n, **per_member[n]) for n in names]
-    return FusedModel(models, precisions=precisions, blurs=blurs)
+    return FusedModel(models, precisions=precisions, blurs=blurs,
+                      adapt_precisions=_flag(adapt_precisions, "adapt_precisions"))

@@ -135,6 +135,16 @@ def sensory_form(model):
     return likelihood, likelihood.observe
 
 
+def weigh_channels(t: torch.Tensor, weights: torch.Tensor, channels: int | None = None) -> torch.Tensor:
+    """Channel k of t scaled by sqrt(weights[:, k]): an error (B, K, H, W), or with `channels` = K a
+    Jacobian (B, K*H*W, n), so that the Newton step weighs channel k's squared error by weights (B, K)."""
+    scale = weights.sqrt()
+    if channels is None:
+        return t * scale[:, :, None, None]
+    b, p, n = t.shape
+    return (t.view(b, channels, p // channels, n) * scale[:, :, None, None]).view(b, p, n)
+
+
 def joint_bounds(model, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(lower, upper), each (n,), from JOINT_LIMITS for model.joint_names (unknown names: +-inf)."""
     limits = [JOINT_LIMITS.get(name, (-math.inf, math.inf)) for name in model.joint_names]
@@ -187,7 +197,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     """Batched perceptual inference: `steps` Euler steps of mu_dot = K dg/dmu^T e_v / Sigma_v.
 
     model: a ForwardModel (any module with joint_names mapping (B, n) rad to (B, C, H, W)); one
-        with a `likelihood` (FusedModel) is compared with the images through it (sensory_form).
+        with a `likelihood` (FusedModel) is compared with the images through it (sensory_form), and
+        one whose likelihood adapts its precisions (FusedModel's adapt_precisions) has its channels
+        reweighed once a trial has settled (`patience` steps, as for the early exit), then settles again.
     images: (B, 1, H, W) observations in [0, 1]; mu0: (B, n) initial belief (rad). Runs on
     mu0's device; images are moved there. Sigma_v adapts once per trial (params.gamma).
     history: also return mu_history (T, B, n) and error_history (T, B).
@@ -228,6 +240,11 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     model, observe = sensory_form(model)
     if observe is not None:
         x_all = observe(x_all)
+    reweigh = model.channel_weights if getattr(model, "adapt_precisions", False) else None
+    if reweigh is not None and method != "newton":
+        raise ValueError(f"Expected method='newton' for a model that adapts its precisions; got method={method!r}")
+    weights = None if reweigh is None else torch.ones(batch, x_all.shape[1], dtype=mu0.dtype, device=dev)
+    reweighed = torch.zeros(batch, dtype=torch.bool, device=dev)
 
     out_mu = mu0.clone()
     out_steps = torch.full((batch,), steps, dtype=torch.long, device=dev)
@@ -264,17 +281,18 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 adapted_at[ids[now_adapted & ~adapted]] = t
                 adapted = now_adapted
             if method == "newton":
-                if blur is None:
-                    candidate = mu + laplace_newton_step(jac, e_v, damping=lm)
-                else:
-                    e_blur = blur(e_v)
-                    candidate = mu + laplace_newton_step(blur.jacobian(jac, x.shape[1:]), e_blur, damping=lm)
+                e_fit, j_fit = (e_v, jac) if blur is None else (blur(e_v), blur.jacobian(jac, x.shape[1:]))
+                e_plain = e_fit
+                if weights is not None:
+                    e_fit, j_fit = weigh_channels(e_fit, weights), weigh_channels(j_fit, weights, x.shape[1])
+                candidate = mu + laplace_newton_step(j_fit, e_fit, damping=lm)
                 if bounds is not None:
                     candidate = torch.maximum(torch.minimum(candidate, bounds[1]), bounds[0])
                 with torch.no_grad():
                     e_new = prediction_error(x, model(candidate))
-                    better = (mean_squared(e_new) < error if blur is None
-                              else mean_squared(blur(e_new)) < mean_squared(e_blur))
+                    e_new = e_new if blur is None else blur(e_new)
+                    e_new = e_new if weights is None else weigh_channels(e_new, weights)
+                    better = mean_squared(e_new) < mean_squared(e_fit)
                 new_mu = torch.where(better[:, None], candidate, mu)
                 lm = torch.where(better, lm / 3, lm * 10).clamp(1e-6, 1e6)
             else:
@@ -291,6 +309,12 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
             if method == "newton":  # near-isotropic steps: a step below tol leaves less than tol to go
                 settled = settled | (step_size < tol)
             streak = torch.where(settled, streak + 1, torch.zeros_like(streak))
+            if weights is not None:  # settled under the fixed precisions: re-estimate them there, settle again
+                due = (streak >= patience) & ~reweighed
+                if bool(due.any()):
+                    weights[due] = reweigh(e_plain[due])
+                    reweighed, streak = reweighed | due, torch.where(due, 0, streak)
+                    lm = torch.where(due, torch.full_like(lm, 1e-3), lm)
             prev_step = step_size
             mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
             if history:
@@ -312,6 +336,8 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 ids, mu, x, sigma = ids[keep], mu[keep], x[keep], sigma[keep]
                 adapted, streak, prev_step, error = adapted[keep], streak[keep], prev_step[keep], error[keep]
                 lm = lm[keep]
+                if weights is not None:
+                    weights, reweighed = weights[keep], reweighed[keep]
                 if ids.numel() == 0:
                     break
 
