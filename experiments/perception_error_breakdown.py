@@ -6,6 +6,7 @@
 Reads the benchmark's per-trial results (trials.csv) and prints, per level:
 - the share of trials with every joint within 1 deg of the truth, and per joint;
 - the median absolute error per joint;
+- the gross errors: the trials with a joint more than 5 deg off, and the cores they are at;
 - per core (its 10 tests share the true pose): the mean signed error of mu - truth (the core's
   bias: what the model's minimum is off by there) and the spread of the tests around it; the
   mean over cores of |bias| against the mean within-core std says whether the error is the
@@ -45,6 +46,10 @@ def load_trials(path: Path, model: str, level: int) -> tuple[np.ndarray, np.ndar
         np.array(truth).reshape(-1, len(JOINT_NAMES))
 
 
+GROSS_DEG = 5.0
+"""deg: a trial with a joint further off than this counts as a gross error (a wrong minimum)."""
+
+
 def breakdown(core: np.ndarray, mu: np.ndarray, truth: np.ndarray) -> dict:
     """The figures above for one level; errors in degrees."""
     signed = np.degrees(mu - truth)
@@ -58,8 +63,11 @@ def breakdown(core: np.ndarray, mu: np.ndarray, truth: np.ndarray) -> dict:
     def per_joint(values) -> dict:
         return {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, values)}
 
+    gross = (err > GROSS_DEG).any(axis=1)
     return {"trials": int(len(err)), "failed": int((~finite).sum()), "cores": int(len(cores)),
             "all_joints_within_1deg": round(float((err < 1).all(axis=1).mean()), 3),
+            "gross_errors": {"threshold_deg": GROSS_DEG, "trials": int(gross.sum()),
+                             "cores": sorted(int(c) for c in np.unique(core[gross]))},
             "within_1deg": per_joint((err < 1).mean(axis=0)),
             "mae_deg": per_joint(err.mean(axis=0)), "median_abs_error_deg": per_joint(np.median(err, axis=0)),
             "mean_abs_core_bias_deg": per_joint(np.abs(bias).mean(axis=0)),

@@ -8,6 +8,7 @@ from .agent import ActiveInferenceAgent, AgentStep, ClosedLoopLog, run_closed_lo
 from .constants import IMAGE_SHAPE, JOINT_NAMES
 from .conv_decoder import ConvDecoder
 from .forward_model import ForwardModel
+from .fused_model import FusedModel
 from .inference_params import InferenceParams
 from .perception import DivergenceError, PerceptionResult, perceive
 from .preprocessing import preprocess
@@ -18,6 +19,7 @@ __all__ = [
     "ConvDecoder",
     "JOINT_NAMES",
     "ForwardModel",
+    "FusedModel",
     "available_forward_models",
     "load_forward_model",
     "preprocess",

@@ -35,6 +35,8 @@ for the silhouette)."""
 DEFAULT_BLURS = (2.0, 0.0)
 """pixels: the decoder's benchmark perception blur; the silhouette sees its error unblurred."""
 DEFAULT_ADAPT = True
+"""Re-estimate the precisions at the settled belief (FusedModel's adapt_precisions): on the tuning
+set it lowers the mean MAE at levels 1 and 2 (docs/fusion.md)."""
 DEFAULT_DECODER_OPTIONS = {"width": "2"}
 """The default members' decoder, unless decoder options are given: the wider shipped one."""
 

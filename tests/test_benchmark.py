@@ -465,6 +465,9 @@ def test_perception_error_breakdown_known_answer(monkeypatch):
     assert out["mean_abs_core_bias_deg"]["LShoulderPitch"] == 1.0  # (2 + 0) / 2
     assert out["mean_within_core_std_deg"]["LShoulderPitch"] == 0.25  # (0 + 0.5) / 2
     assert out["mae_deg"]["LShoulderPitch"] == 1.25 and out["cores"] == 2
+    assert out["gross_errors"] == {"threshold_deg": 5.0, "trials": 0, "cores": []}
+    off = breakdown(np.array([0, 1, 1]), np.radians([[0, 0, 4.9, 0], [0, 0, 0, -5.1], [0, 0, 0, 0]]), truth[:3])
+    assert off["gross_errors"] == {"threshold_deg": 5.0, "trials": 1, "cores": [1]}
 
 
 def test_action_runs_compare_known_answer(monkeypatch):

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from pixelai import ActiveInferenceAgent, InferenceParams, perceive, run_closed_loop
+from pixelai import ActiveInferenceAgent, FusedModel, InferenceParams, perceive, run_closed_loop
 from pixelai.conv_decoder import SHIPPED_CHECKPOINTS
-from pixelai.fused_model import FusedModel, load_fusion
+from pixelai.fused_model import load_fusion
 from pixelai.image_blur import GaussianBlur
 
 from .test_engine_agent import IntegratorWorld
@@ -58,6 +58,31 @@ def test_perception_settles_at_the_weighted_least_squares_pose(method):
                    early_exit=True, tol=1e-10)
     torch.testing.assert_close(res.mu[0], expected, atol=1e-6, rtol=0)
     assert (res.mu[0] - torch.tensor([0.1, -0.05], dtype=torch.float64)).abs().max() > 1e-3
+
+
+def test_adapted_precisions_are_those_of_the_members_errors_at_the_first_fixed_point():
+    """adapt_precisions: settled at the weighted least-squares pose mu1 of the given precisions,
+    perception weighs each member by 1 / its mean squared error there and settles at that
+    weighting's least-squares pose (closed forms for two linear members)."""
+    a, b = LinearModel(seed=0), LinearModel(seed=1)
+    x = a(torch.tensor([[0.1, -0.05]], dtype=torch.float64))
+    r = (x.flatten(1) - a.b)[0]
+
+    def least_squares(w):
+        return torch.linalg.solve(w[0] * a.A.T @ a.A + w[1] * b.A.T @ b.A, w[0] * a.A.T @ r + w[1] * b.A.T @ r)
+
+    mu1 = least_squares([1.0, 0.25])
+    mse = [(r - m.A @ mu1).pow(2).mean() for m in (a, b)]
+    expected = least_squares([1 / mse[0], 1 / mse[1]])
+    fused = FusedModel([a, b], precisions=[1.0, 0.25], blurs=[0.0, 0.0], adapt_precisions=True)
+    res = perceive(fused, x, torch.zeros(1, 2, dtype=torch.float64), PARAMS, 2000, method="newton",
+                   early_exit=True, tol=1e-10)
+    assert (expected - mu1).abs().max() > 1e-3
+    torch.testing.assert_close(res.mu[0], expected, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="method='newton'"):
+        perceive(fused, x, torch.zeros(1, 2, dtype=torch.float64), PARAMS, 10, method="gradient")
+    with pytest.raises(ValueError, match="adapt_precisions a bool"):
+        FusedModel([a], precisions=[1.0], blurs=[0.0], adapt_precisions="yes")
 
 
 @pytest.mark.parametrize("method", ["newton", "gradient"])
@@ -118,12 +143,16 @@ def test_bad_members_and_settings_are_refused():
         load_fusion(**{"silhoutte.width": "2"})
     with pytest.raises(ValueError, match="one value per member"):
         load_fusion(precisions="1,0.1,3")
+    with pytest.raises(ValueError, match="adapt_precisions on or off"):
+        load_fusion(adapt_precisions="sometimes")
 
 
 def test_the_registry_builds_it_from_command_line_strings():
-    fused = load_fusion(members="decoder,silhouette", precisions="1,0.1", blurs="2,0.5")
+    fused = load_fusion(members="decoder,silhouette", precisions="1,0.1", blurs="2,0.5", adapt_precisions="off")
     assert [type(m).__name__ for m in fused.members] == ["ConvDecoder", "SilhouetteModel"]
     assert fused.likelihood.precisions == (1.0, 0.1) and fused.likelihood.blurs == (2.0, 0.5)
+    assert not fused.likelihood.adapt_precisions
     assert fused.members[0].width == 2  # the default members' decoder is the wider one
     narrow = load_fusion(**{"decoder.path": str(SHIPPED_CHECKPOINTS[1])})
     assert narrow.members[0].width == 1 and narrow.likelihood.precisions == (1.0, 0.1)
+    assert narrow.likelihood.adapt_precisions
