@@ -100,11 +100,11 @@ class FusedLikelihood(torch.nn.Module):
         gs, jacs = [], []
         for k, member in enumerate(self.members):
             g, jac = jacobian_forward(member, mu)
-            blur, scale = self._filters[k], math.sqrt(self.precisions[k])
+            blur = self._filters[k]
             if blur is not None:
-                g, jac = blur(g.reshape(-1, 1, *self.image_shape)).flatten(1), blur.jacobian(jac, (1, *self.image_shape))
-            gs.append(scale * g)
-            jacs.append(scale * jac)
+                jac = blur.jacobian(jac, (1, *self.image_shape))
+            gs.append(self._channel(k, g.reshape(-1, 1, *self.image_shape)).flatten(1))
+            jacs.append(math.sqrt(self.precisions[k]) * jac)
         return torch.cat(gs, dim=1), torch.cat(jacs, dim=1)
 
 
@@ -181,7 +181,7 @@ def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=No
     for key, value in member_options.items():
         name, dot, option = key.partition(".")
         if not dot or name not in per_member or not option:
-            raise ValueError(f"Expected fusion options 'precisions', 'blurs', 'members' or MEMBER.KEY with a member "
+            raise ValueError(f"Expected fusion options 'members', 'precisions', 'blurs', 'adapt_precisions' or MEMBER.KEY with a member "
                              f"in {names}; got {key!r}")
         per_member[name][option] = value
     default = tuple(names) == DEFAULT_MEMBERS
