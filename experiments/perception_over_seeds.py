@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.metrics import PAPER_TABLE2  # noqa: E402
+from pixelai.benchmark.run import ADDED_TRIAL_SETTINGS  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 
 
@@ -34,7 +35,8 @@ def _setting(config: dict) -> dict:
     """The configuration a comparison over seeds must hold fixed: all that perception reads."""
     setting = {k: v for k, v in config.items()
                if k not in ("models", "tasks", "levels", *ACTION_ONLY) and not k.startswith("action_")}
-    setting["trials"] = {k: v for k, v in config["trials"].items() if k != "seed"}
+    trials = {**ADDED_TRIAL_SETTINGS, **config["trials"]}
+    setting["trials"] = {k: v for k, v in trials.items() if k != "seed"}
     return setting
 
 

@@ -88,6 +88,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "before per-trial streams)")
     ap.add_argument("--no-early-exit", action="store_true", help="run every step of every trial")
     ap.add_argument("--chunk", type=int, default=100, help="trials per resumable chunk (default: %(default)s)")
+    ap.add_argument("--min-start-coverage", type=float, default=0.025,
+                    help="a level-1 or level-2 test whose start shows the arm on less than this share of the view "
+                         "is drawn again, as the authors' released experiments restarted such trials; 0: off, the "
+                         "trial sets of runs before this option (default: %(default)s)")
     ap.add_argument("--noise-std", type=float, default=0.007, help="camera pixel noise std on [0, 1] (default: %(default)s)")
     ap.add_argument("--device", default="cpu", help="torch device for the models, e.g. cpu or cuda (default: %(default)s)")
     ap.add_argument("--model-option", action="append", default=[], metavar="MODEL:KEY=VALUE",
@@ -138,7 +142,7 @@ def config_from_args(args):
         return value if value is not None else (QUICK[key] if args.quick else full)
 
     trials = TrialConfig(n_cores=pick(args.cores, "cores", 50), tests_per_core=pick(args.tests_per_core, "tests_per_core", 10),
-                         seed=args.seed, noise_std=args.noise_std)
+                         seed=args.seed, noise_std=args.noise_std, min_start_coverage=args.min_start_coverage)
     return BenchmarkConfig(models=tuple(args.models), tasks=tuple(args.tasks), levels=tuple(args.levels), trials=trials,
                            perception_steps=pick(args.perception_steps, "perception_steps", 5000),
                            action_steps=pick(args.action_steps, "action_steps", 1500),

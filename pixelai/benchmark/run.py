@@ -233,12 +233,15 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
+ADDED_TRIAL_SETTINGS = {"min_start_coverage": 0.0}
+"""TrialConfig fields added after results were first recorded, with the value those runs had."""
 
 
 def _check_config(out: Path, cfg: BenchmarkConfig, workers: int = 1) -> None:
     path = out / "config.json"
     if path.is_file():
         old = {**ADDED_SETTINGS, **json.loads(path.read_text())["config"]}
+        old["trials"] = {**ADDED_TRIAL_SETTINGS, **old["trials"]}
         if old != cfg.to_json():
             raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got {old} there "
                              f"and {cfg.to_json()} now. Use another --out.")

@@ -2,8 +2,12 @@
 
 Level 1: one random joint perturbed by +-U[5, 10] deg; level 2: all four joints, each
 +-U[5, 10] deg; the sign flips where the perturbed angle would cross a limit. Level 3: the
-start is another core. Cores are kept only if the arm covers > 4 % of the image in the world.
-A trial set is generated once per seed and saved, so every model sees the same trials.
+start is another core. Cores are kept only if the arm covers > 4 % of the image in the world,
+and, as in the authors' released experiments, a level-1 or level-2 test whose start shows the
+arm on < 2.5 % of the image is drawn again (the released code restarted such a trial when its
+first predicted image showed so little of the arm; here the world's view at the start decides, so
+that every model gets the same trials). A trial set is generated once per seed and saved, so every
+model sees the same trials.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ class TrialConfig:
     tests_per_core: int = 10
     seed: int = 0
     min_coverage: float = 0.04
+    min_start_coverage: float = 0.025
     perturbation_deg: tuple[float, float] = (5.0, 10.0)
     noise_std: float = 0.007
 
@@ -39,6 +44,9 @@ class TrialConfig:
         lo, hi = self.perturbation_deg
         if not 0 < lo <= hi:
             raise ValueError(f"Expected 0 < perturbation_deg[0] <= perturbation_deg[1]; got {self.perturbation_deg}")
+        if not 0 <= self.min_start_coverage <= self.min_coverage:
+            raise ValueError(f"Expected 0 <= min_start_coverage <= min_coverage ({self.min_coverage}); "
+                             f"got {self.min_start_coverage}")
 
 
 @dataclass
@@ -70,7 +78,7 @@ class TrialSet:
     @classmethod
     def load(cls, path) -> "TrialSet":
         with np.load(path, allow_pickle=False) as f:
-            cfg = json.loads(str(f["config"]))
+            cfg = {"min_start_coverage": 0.0, **json.loads(str(f["config"]))}  # sets saved before the rule had none
             cfg["perturbation_deg"] = tuple(cfg["perturbation_deg"])
             return cls(TrialConfig(**cfg), f["cores"], {k: f[f"starts_{k}"] for k in LEVELS}, f["core_images"],
                        f["start_core"])
@@ -87,8 +95,16 @@ def perturb(core: np.ndarray, joints, rng, lo_deg: float, hi_deg: float) -> np.n
     return q
 
 
+MAX_REDRAWS = 1000
+
+
 def build_trial_set(cfg: TrialConfig = TrialConfig()) -> TrialSet:
-    """Draw cores (kept when in view) and the tests of every level, from cfg.seed."""
+    """Draw cores (kept when in view) and the tests of every level, from cfg.seed.
+
+    A level-1 or level-2 start whose view shows the arm on less than cfg.min_start_coverage is
+    drawn again from a stream of its own (seeded by the trial seed, core, test and level), so the
+    starts that pass are those the set would have without the rule, and level 3 is unchanged.
+    """
     from renderers.nao_world import NaoWorld
 
     rng = np.random.default_rng(cfg.seed)
@@ -114,7 +130,26 @@ def build_trial_set(cfg: TrialConfig = TrialConfig()) -> TrialSet:
         for k in range(t):
             starts[1][i, k] = perturb(core, [rng.integers(4)], rng, lo, hi)
             starts[2][i, k] = perturb(core, range(4), rng, lo, hi)
+    if cfg.min_start_coverage > 0:
+        with NaoWorld(noise_std=0.0) as world:
+            for level, joints in ((1, None), (2, range(4))):
+                for i, k in np.ndindex(c, t):
+                    starts[level][i, k] = _start_in_view(world, cores[i], starts[level][i, k], joints, cfg, (i, k, level))
     return TrialSet(cfg, cores, starts, np.array(images, dtype=np.float32), start_core)
+
+
+def _start_in_view(world, core, start, joints, cfg: TrialConfig, key) -> np.ndarray:
+    """start if the world shows the arm on >= cfg.min_start_coverage of the view there, else a
+    fresh perturbation of core (one random joint when joints is None) that does."""
+    redraw = np.random.default_rng([cfg.seed, *key])
+    lo, hi = cfg.perturbation_deg
+    for _ in range(MAX_REDRAWS):
+        world.reset(start)
+        if world.arm_coverage() >= cfg.min_start_coverage:
+            return start
+        start = perturb(core, [redraw.integers(4)] if joints is None else joints, redraw, lo, hi)
+    raise RuntimeError(f"Expected a start within {cfg.perturbation_deg} deg of core {np.round(core, 4).tolist()} that "
+                       f"shows the arm on >= {cfg.min_start_coverage} of the view; none in {MAX_REDRAWS} draws")
 
 
 def load_or_build(path, cfg: TrialConfig) -> TrialSet:
