@@ -47,6 +47,43 @@ def test_cores_are_in_view(trial_set):
             assert w.arm_coverage() > 0.04
 
 
+def test_starts_that_show_too_little_of_the_arm_are_drawn_again():
+    from renderers.nao_world import NaoWorld
+
+    kw = dict(n_cores=6, tests_per_core=4, seed=3)
+    plain = build_trial_set(TrialConfig(**kw, min_start_coverage=0.0))
+    strict = build_trial_set(TrialConfig(**kw, min_start_coverage=0.04))  # the cores' own bar: many redraws
+    assert np.array_equal(strict.cores, plain.cores) and np.array_equal(strict.starts[3], plain.starts[3])
+    redrawn = 0
+    with NaoWorld() as w:
+        for lvl in (1, 2):
+            for i, k in np.ndindex(6, 4):
+                w.reset(plain.starts[lvl][i, k])
+                kept = w.arm_coverage() >= 0.04
+                w.reset(strict.starts[lvl][i, k])
+                assert w.arm_coverage() >= 0.04
+                assert np.array_equal(strict.starts[lvl][i, k], plain.starts[lvl][i, k]) == kept
+                redrawn += not kept
+    assert redrawn > 0  # the rule was exercised
+    d1 = np.degrees(np.abs(strict.starts[1] - strict.cores[:, None]))  # a redraw is still a test of its level
+    assert np.all((d1 > 0).sum(axis=2) == 1) and np.all((d1.max(axis=2) >= 5 - 1e-9) & (d1.max(axis=2) <= 10 + 1e-9))
+    d2 = np.degrees(np.abs(strict.starts[2] - strict.cores[:, None]))
+    assert np.all((d2 >= 5 - 1e-9) & (d2 <= 10 + 1e-9))
+    with pytest.raises(ValueError, match="min_start_coverage"):
+        TrialConfig(min_start_coverage=0.05)
+
+
+def test_trial_sets_saved_before_the_start_rule_load_with_it_off(trial_set, tmp_path):
+    path = trial_set.save(tmp_path / "t.npz")
+    with np.load(path) as f:
+        arrays = dict(f)
+    config = json.loads(str(arrays["config"]))
+    del config["min_start_coverage"]
+    arrays["config"] = np.array(json.dumps(config))
+    np.savez(path, **arrays)
+    assert TrialSet.load(path).config.min_start_coverage == 0.0
+
+
 def test_perturbation_flips_sign_at_a_limit():
     core = np.array([0.0, 0.0, 0.0, JOINT_LIMITS["LElbowRoll"][1] - 0.01])
     for seed in range(20):
