@@ -169,28 +169,38 @@ def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=No
                 adapt_precisions=DEFAULT_ADAPT, **member_options) -> FusedModel:
     """The registry's "fusion": the named forward models (default: the decoder and the silhouette)
     fused with `precisions` and `blurs` (sequences or 'a,b' strings; default DEFAULT_PRECISIONS and
-    DEFAULT_BLURS for the default members, else 1 and 0 each). member_options "NAME.KEY": VALUE go
-    to load_forward_model(NAME, KEY=VALUE), e.g. {"decoder.path": "runs/x/best.pt"}; the default
-    members' decoder without any is the wider shipped one (DEFAULT_DECODER_OPTIONS)."""
+    DEFAULT_BLURS for the default members, else 1 and 0 each). member_options "MEMBER.KEY": VALUE go
+    to load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0 (which
+    tells apart members of one name), e.g. {"decoder.path": "runs/x/best.pt"} or, with members
+    "decoder,decoder", {"1.path": "runs/x/best.pt"}; the default members' decoder without any is
+    the wider shipped one (DEFAULT_DECODER_OPTIONS)."""
     from .registry import load_forward_model
 
     names = [m.strip() for m in members.split(",")] if isinstance(members, str) else list(members)
     if not names or any(not n or n == "fusion" for n in names):
         raise ValueError(f"Expected members as forward model names other than 'fusion'; got {members!r}")
-    per_member: dict[str, dict] = {n: {} for n in names}
+    per_member: list[dict] = [{} for _ in names]
     for key, value in member_options.items():
-        name, dot, option = key.partition(".")
-        if not dot or name not in per_member or not option:
-            raise ValueError(f"Expected fusion options 'members', 'precisions', 'blurs', 'adapt_precisions' or MEMBER.KEY with a member "
-                             f"in {names}; got {key!r}")
-        per_member[name][option] = value
+        member, dot, option = key.partition(".")
+        if member.isdigit() and int(member) < len(names):
+            index = int(member)
+        elif names.count(member) == 1:
+            index = names.index(member)
+        else:
+            index = None
+        if not dot or not option or index is None:
+            hint = (f"; {member!r} names {names.count(member)} members, so give its position (0-{len(names) - 1}) "
+                    "instead" if names.count(member) > 1 else "")
+            raise ValueError(f"Expected fusion options 'members', 'precisions', 'blurs', 'adapt_precisions' or "
+                             f"MEMBER.KEY with MEMBER one of {names} or a position 0-{len(names) - 1}; got {key!r}{hint}")
+        per_member[index][option] = value
     default = tuple(names) == DEFAULT_MEMBERS
-    if default and not per_member["decoder"]:
-        per_member["decoder"] = dict(DEFAULT_DECODER_OPTIONS)
+    if default and not per_member[0]:
+        per_member[0] = dict(DEFAULT_DECODER_OPTIONS)
     if precisions is None:
         precisions = DEFAULT_PRECISIONS if default else [1.0] * len(names)
     if blurs is None:
         blurs = DEFAULT_BLURS if default else [0.0] * len(names)
-    models = [load_forward_model(n, **per_member[n]) for n in names]
+    models = [load_forward_model(n, **options) for n, options in zip(names, per_member)]
     return FusedModel(models, precisions=precisions, blurs=blurs,
                       adapt_precisions=_flag(adapt_precisions, "adapt_precisions"))

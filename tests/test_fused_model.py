@@ -141,6 +141,10 @@ def test_bad_members_and_settings_are_refused():
         load_fusion(members="decoder,fusion")
     with pytest.raises(ValueError, match="MEMBER.KEY"):
         load_fusion(**{"silhoutte.width": "2"})
+    with pytest.raises(ValueError, match="MEMBER.KEY"):
+        load_fusion(**{"2.width": "2"})  # a position past the members
+    with pytest.raises(ValueError, match="names 2 members, so give its position"):
+        load_fusion(members="decoder,decoder", **{"decoder.width": "2"})
     with pytest.raises(ValueError, match="one value per member"):
         load_fusion(precisions="1,0.1,3")
     with pytest.raises(ValueError, match="adapt_precisions on or off"):
@@ -156,3 +160,5 @@ def test_the_registry_builds_it_from_command_line_strings():
     narrow = load_fusion(**{"decoder.path": str(SHIPPED_CHECKPOINTS[1])})
     assert narrow.members[0].width == 1 and narrow.likelihood.precisions == (1.0, 0.1)
     assert narrow.likelihood.adapt_precisions
+    two = load_fusion(members="decoder,decoder", **{"1.width": "2"})  # members of one name, by position
+    assert [m.width for m in two.members] == [1, 2]
