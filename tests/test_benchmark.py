@@ -194,6 +194,19 @@ def test_config_is_validated():
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
 
+def test_runs_recorded_before_the_start_rule_resume_with_it_off(tmp_path):
+    from pixelai.benchmark.run import _check_config
+
+    cfg = BenchmarkConfig(trials=TrialConfig(min_start_coverage=0.0))
+    old = cfg.to_json()
+    del old["trials"]["min_start_coverage"]
+    (tmp_path / "config.json").write_text(json.dumps({"config": old}))
+    _check_config(tmp_path, cfg)
+    (tmp_path / "config.json").write_text(json.dumps({"config": old}))
+    with pytest.raises(ValueError, match="same configuration"):
+        _check_config(tmp_path, BenchmarkConfig())  # the default draws those trials again
+
+
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 
@@ -321,6 +334,8 @@ def test_model_options_from_the_command_line():
     assert cfg.perception_blur == (("silhouette", 1.0),)
     assert config_from_args(ap.parse_args([])).perception_blur == (("decoder", 2.0),)
     assert config_from_args(ap.parse_args([])).efference_copy is True
+    assert config_from_args(ap.parse_args([])).trials.min_start_coverage == 0.025
+    assert config_from_args(ap.parse_args(["--min-start-coverage", "0"])).trials.min_start_coverage == 0.0
     assert config_from_args(ap.parse_args(["--efference-copy", "off"])).efference_copy is False
     assert config_from_args(ap.parse_args(["--method", "gradient"])).efference_copy is False
     assert config_from_args(ap.parse_args(["--action-reperceive", "15"])).action_reperceive == 15
