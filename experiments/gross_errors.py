@@ -1,0 +1,160 @@
+"""Why perception ends far off: the model's own minimum, or a search that stopped short of it?
+
+    python experiments/gross_errors.py --results results/RUN [--model decoder] [--model-option KEY=VALUE]
+        [--levels 1 2] [--threshold 5] [--datasets data/a.npz data/b.npz ...] [--radius 0.1] [--out FILE.json]
+
+For each perception trial of a benchmark run with a joint more than --threshold deg from the
+truth (a gross error), it evaluates the model's perception objective, the squared error
+|B (x - g(mu))|^2 that perception lowers (B the run's perception blur for the model, x the
+core's observation from the run's trials.npz), at the trial's final belief and at the true pose:
+- F(truth) > F(end): the model's minimum is off (a better search would not help; the model must
+  improve where the view is);
+- F(truth) <= F(end): perception stopped at a worse point than the truth, a search failure.
+A fused model is evaluated through its likelihood with its fixed precisions.
+
+Per core with gross errors it lists the trials of each kind and, with --datasets (training sets
+of `pixelai make-dataset`), how many training poses lie within --radius rad of the core in every
+joint, beside the median count over all the run's cores: how densely the model was trained there.
+Prints a table and writes the figures as JSON (default: beside trials.csv).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pixelai import load_forward_model  # noqa: E402
+from pixelai.atomic_io import atomic_text  # noqa: E402
+from pixelai.benchmark.trials import TrialSet  # noqa: E402
+from pixelai.constants import JOINT_NAMES  # noqa: E402
+from pixelai.image_blur import GaussianBlur  # noqa: E402
+from pixelai.perception import sensory_form  # noqa: E402
+
+
+def perception_objective(model, images: torch.Tensor, mu: torch.Tensor, blur: float) -> torch.Tensor:
+    """|B (x - g(mu))|^2 (N,) for images (N, 1, H, W) in [0, 1] and mu (N, n) rad; B a Gaussian
+    blur of std `blur` pixels (0: none). A model with a likelihood is compared through it."""
+    module, observe = sensory_form(model)
+    x = images if observe is None else observe(images)
+    with torch.no_grad():
+        e = x - module(mu).reshape(x.shape)
+        if blur > 0:
+            e = GaussianBlur(blur)(e)
+    return (e.flatten(1) ** 2).sum(dim=1)
+
+
+def classify(f_end: np.ndarray, f_truth: np.ndarray) -> np.ndarray:
+    """'model minimum' where the truth scores worse than the final belief, else 'search failure'."""
+    return np.where(f_truth > f_end, "model minimum", "search failure")
+
+
+def poses_near(cores: np.ndarray, poses: np.ndarray, radius: float) -> np.ndarray:
+    """(C,) the number of poses (P, n) within `radius` rad of each core (C, n) in every joint."""
+    return np.array([int((np.abs(poses - c).max(axis=1) < radius).sum()) for c in cores])
+
+
+def _gross_trials(path: Path, model: str, level: int, threshold: float):
+    rows = [r for r in csv.DictReader(open(path, newline=""))
+            if r["model"] == model and r["task"] == "perception" and int(r["level"]) == level]
+    if not rows:
+        return None
+    mu = np.array([[float(r[f"mu_{j}"]) for j in JOINT_NAMES] for r in rows])
+    truth = np.array([[float(r[f"true_{j}"]) for j in JOINT_NAMES] for r in rows])
+    core = np.array([int(r["core"]) for r in rows])
+    err = np.degrees(np.abs(mu - truth))
+    gross = np.isfinite(err).all(axis=1) & (err > threshold).any(axis=1)
+    return len(rows), core[gross], mu[gross], truth[gross], err[gross]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--results", type=Path, required=True, help="a benchmark results directory (trials.csv, trials.npz)")
+    ap.add_argument("--model", default="decoder", help="the model's registry name in the results (default: decoder)")
+    ap.add_argument("--model-option", action="append", default=None, metavar="KEY=VALUE",
+                    help="load_forward_model options (default: the run's own for the model)")
+    ap.add_argument("--levels", nargs="+", type=int, default=[1, 2], choices=[1, 2, 3])
+    ap.add_argument("--threshold", type=float, default=5.0, help="deg: a gross error (default: %(default)s)")
+    ap.add_argument("--datasets", nargs="+", type=Path, default=[], help="training sets to count poses near the cores")
+    ap.add_argument("--radius", type=float, default=0.1, help="rad, per joint, for --datasets (default: %(default)s)")
+    ap.add_argument("--out", type=Path, default=None, help="JSON output (default: RESULTS/gross_errors.json)")
+    args = ap.parse_args(argv)
+    for name in ("trials.csv", "trials.npz", "config.json"):
+        if not (args.results / name).is_file():
+            ap.error(f"Expected a benchmark results directory with {name} at {args.results}; got none")
+    if args.threshold <= 0 or args.radius <= 0:
+        ap.error(f"Expected --threshold > 0 and --radius > 0; got {args.threshold}, {args.radius}")
+
+    config = json.loads((args.results / "config.json").read_text())["config"]
+    if args.model_option is None:
+        options = {k: v for m, k, v in config.get("model_options", []) if m == args.model}
+    else:
+        options = dict(text.split("=", 1) for text in args.model_option if "=" in text)
+        if len(options) != len(args.model_option):
+            ap.error(f"Expected --model-option KEY=VALUE; got {args.model_option}")
+    blur = dict(config.get("perception_blur", [])).get(args.model, 0.0)
+    model = load_forward_model(args.model, **options).eval()
+    trials = TrialSet.load(args.results / "trials.npz")
+    near = None
+    if args.datasets:
+        poses = []
+        for path in args.datasets:
+            with np.load(path, allow_pickle=False) as f:
+                if "angles" not in f.files:
+                    ap.error(f"Expected a dataset of `pixelai make-dataset` (with 'angles') at {path}; got {f.files}")
+                poses.append(f["angles"])
+        near = poses_near(trials.cores, np.concatenate(poses), args.radius)
+
+    report = {"results": str(args.results), "model": args.model, "options": options, "blur": blur,
+              "threshold_deg": args.threshold, "levels": {}}
+    if near is not None:
+        report.update(datasets=[str(p) for p in args.datasets], radius=args.radius,
+                      median_poses_near_a_core=float(np.median(near)))
+    for level in args.levels:
+        got = _gross_trials(args.results / "trials.csv", args.model, level, args.threshold)
+        if got is None:
+            print(f"level {level}: no perception trials of {args.model} in {args.results}")
+            continue
+        n, core, mu, truth, err = got
+        images = torch.as_tensor(trials.core_images[core])
+        dtype = images.dtype
+        f_end = perception_objective(model, images, torch.as_tensor(mu, dtype=dtype), blur).numpy()
+        f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur).numpy()
+        kind = classify(f_end, f_truth)
+        per_core = {}
+        for c in np.unique(core):
+            sel = core == c
+            entry = {"trials": int(sel.sum()), "model_minimum": int((kind[sel] == "model minimum").sum()),
+                     "mean_error_deg": np.round(err[sel].mean(axis=0), 3).tolist(),
+                     "objective_end": float(np.median(f_end[sel])), "objective_truth": float(f_truth[sel][0])}
+            if near is not None:
+                entry["poses_near"] = int(near[c])
+            per_core[int(c)] = entry
+        report["levels"][level] = {"trials": n, "gross": int(len(core)),
+                                   "model_minimum": int((kind == "model minimum").sum()),
+                                   "search_failure": int((kind == "search failure").sum()), "cores": per_core}
+        failures = int((kind == "search failure").sum())
+        print(f"level {level}: {len(core)} of {n} trials with a joint > {args.threshold} deg off; "
+              f"{len(core) - failures} at the model's own minimum, {failures} search failure{'s' * (failures != 1)}")
+        for c, e in per_core.items():
+            dens = "" if near is None else f", {e['poses_near']} training poses near (median {np.median(near):.0f})"
+            print(f"  core {c:3d}: {e['trials']} trial{'s' * (e['trials'] != 1)} ({e['model_minimum']} at the model's "
+                  f"minimum), mean error "
+                  f"{' / '.join(f'{v:.1f}' for v in e['mean_error_deg'])} deg, objective at the end "
+                  f"{e['objective_end']:.3f} vs truth {e['objective_truth']:.3f}{dens}")
+    out = args.out or args.results / "gross_errors.json"
+    atomic_text(out, json.dumps(report, indent=2))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
