@@ -18,6 +18,7 @@ def _make_dataset(args) -> int:
     cfg = DatasetConfig(samples=args.samples, uniform_fraction=args.uniform_fraction,
                         operator_fraction=args.operator_fraction, seed=args.seed, min_coverage=args.min_coverage,
                         max_coverage=args.max_coverage, noise_std=args.noise_std, gaussian=args.gaussian,
+                        gaussian_scale=args.gaussian_scale,
                         resolution=tuple(args.resolution) if args.resolution else None)
     data = make_dataset(cfg, show_progress=not args.quiet)
     path = save_dataset(data, args.out)
@@ -103,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the third set's Gaussian: 'fitted' by maximum likelihood to this operator set (the paper's "
                         "method) or 'authors', the one the authors fitted to theirs, which the benchmark draws its "
                         "cores from (default: %(default)s)")
+    d.add_argument("--gaussian-scale", type=float, default=1.0,
+                   help="the third set's Gaussian with its standard deviations times this: above 1 it draws more of "
+                        "the poses in its tails, where the benchmark's hardest cores lie (default: %(default)s)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_make_dataset)
 

@@ -51,6 +51,7 @@ class DatasetConfig:
     centre_box: float = 0.25  # waypoint hand within +-centre_box of the image centre (fraction)
     resolution: tuple[int, int] | None = None  # None: the world's standard resolution
     gaussian: str = "fitted"  # "fitted" (ML fit to the operator set) or "authors" (facts.md, the benchmark's)
+    gaussian_scale: float = 1.0  # the Gaussian's standard deviations times this: > 1 reaches further into its tails
 
     def __post_init__(self):
         if self.samples < 10:
@@ -70,6 +71,8 @@ class DatasetConfig:
                              f"{self.noise_std}, {self.camera_rate_hz}, {self.operator_speed}, {self.centre_box}")
         if self.gaussian not in GAUSSIANS:
             raise ValueError(f"Expected gaussian in {GAUSSIANS}; got {self.gaussian!r}")
+        if not (isinstance(self.gaussian_scale, (int, float)) and 0 < self.gaussian_scale <= 10):
+            raise ValueError(f"Expected 0 < gaussian_scale <= 10; got {self.gaussian_scale!r}")
 
     def counts(self) -> dict[str, int]:
         n_uniform = round(self.samples * self.uniform_fraction)
@@ -238,8 +241,9 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
         qu, iu = sample_uniform(world, counts["uniform"], rng, cfg, bar, max_rejected=max_rejected)
         qo, io = sample_operator(world, counts["operator"], rng, cfg, bar, max_rejected=max_rejected)
         fitted = fit_gaussian(qo) if len(qo) else None
-        drawn = (np.array(NAO_GAUSSIAN_MEAN), np.array(NAO_GAUSSIAN_COV)) if cfg.gaussian == "authors" else fitted
-        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, *drawn, bar, max_rejected=max_rejected)
+        mean, cov = (np.array(NAO_GAUSSIAN_MEAN), np.array(NAO_GAUSSIAN_COV)) if cfg.gaussian == "authors" else fitted
+        qg, ig = sample_gaussian(world, counts["gaussian"], rng, cfg, mean, cfg.gaussian_scale ** 2 * cov, bar,
+                                 max_rejected=max_rejected)
         resolution = world.resolution
     bar.close()
     angles = np.concatenate([qu, qo, qg]).astype(np.float32)

@@ -76,6 +76,8 @@ def test_bad_config():
         DatasetConfig(uniform_fraction=-0.1)
     with pytest.raises(ValueError, match="operator samples to fit"):
         DatasetConfig(operator_fraction=0.0)  # the 'fitted' Gaussian needs an operator set
+    with pytest.raises(ValueError, match="gaussian_scale"):
+        DatasetConfig(gaussian_scale=0.0)
 
 
 def test_a_set_without_operator_samples():
@@ -110,6 +112,24 @@ def test_authors_gaussian_option(small):
     gauss = data["angles"][~first]
     assert not np.array_equal(gauss, small["angles"][~first])
     assert np.abs(gauss.mean(axis=0) - NAO_GAUSSIAN_MEAN).max() < 0.25
+
+
+def test_a_wider_gaussian_reaches_further_into_its_tails():
+    """gaussian_scale 2 draws from the same Gaussian with twice its standard deviations."""
+    from pixelai.constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+
+    kw = dict(samples=80, seed=8, uniform_fraction=0.0, operator_fraction=0.0, gaussian="authors")
+    plain = make_dataset(DatasetConfig(**kw), show_progress=False)
+    wide = make_dataset(DatasetConfig(**kw, gaussian_scale=2.0), show_progress=False)
+    assert wide["provenance"]["config"]["gaussian_scale"] == 2.0
+    inverse = np.linalg.inv(np.array(NAO_GAUSSIAN_COV))
+
+    def mahalanobis(q):
+        d = q - np.array(NAO_GAUSSIAN_MEAN)
+        return np.sqrt(np.einsum("ni,ij,nj->n", d, inverse, d))
+
+    # the joint limits and the view filter cut the widened tails: 1.37x here, not 2x
+    assert np.median(mahalanobis(wide["angles"])) > 1.2 * np.median(mahalanobis(plain["angles"]))
 
 
 @pytest.mark.parametrize("method, fractions", [("operator", dict(uniform_fraction=0.0, operator_fraction=0.5)),
