@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.metrics import PAPER_TABLE2  # noqa: E402
-from pixelai.benchmark.run import ADDED_TRIAL_SETTINGS  # noqa: E402
+from pixelai.benchmark.trials import ADDED_TRIAL_SETTINGS  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 
 

@@ -33,7 +33,7 @@ from .metrics import summarise_action, summarise_perception
 from .params import benchmark_params
 from .runner import run_action, run_perception
 from .stopping import ActionStop
-from .trials import TrialConfig, load_or_build
+from .trials import ADDED_TRIAL_SETTINGS, TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
@@ -233,8 +233,6 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
-ADDED_TRIAL_SETTINGS = {"min_start_coverage": 0.0}
-"""TrialConfig fields added after results were first recorded, with the value those runs had."""
 
 
 def _check_config(out: Path, cfg: BenchmarkConfig, workers: int = 1) -> None:

@@ -24,6 +24,8 @@ from ..constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIA
 LEVELS = (1, 2, 3)
 _LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
 _UPPER = np.array([JOINT_LIMITS[n][1] for n in JOINT_NAMES])
+ADDED_TRIAL_SETTINGS = {"min_start_coverage": 0.0}
+"""TrialConfig fields added after trial sets were first saved, with the value those sets had."""
 
 
 @dataclass(frozen=True)
@@ -78,7 +80,7 @@ class TrialSet:
     @classmethod
     def load(cls, path) -> "TrialSet":
         with np.load(path, allow_pickle=False) as f:
-            cfg = {"min_start_coverage": 0.0, **json.loads(str(f["config"]))}  # sets saved before the rule had none
+            cfg = {**ADDED_TRIAL_SETTINGS, **json.loads(str(f["config"]))}
             cfg["perturbation_deg"] = tuple(cfg["perturbation_deg"])
             return cls(TrialConfig(**cfg), f["cores"], {k: f[f"starts_{k}"] for k in LEVELS}, f["core_images"],
                        f["start_core"])
