@@ -21,7 +21,6 @@ Prints a table and writes the figures as JSON (default: beside trials.csv).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -34,9 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pixelai import load_forward_model  # noqa: E402
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
-from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.image_blur import GaussianBlur  # noqa: E402
 from pixelai.perception import sensory_form  # noqa: E402
+from perception_error_breakdown import load_trials  # noqa: E402
 
 
 def perception_objective(model, images: torch.Tensor, mu: torch.Tensor, blur: float) -> torch.Tensor:
@@ -62,16 +61,12 @@ def poses_near(cores: np.ndarray, poses: np.ndarray, radius: float) -> np.ndarra
 
 
 def _gross_trials(path: Path, model: str, level: int, threshold: float):
-    rows = [r for r in csv.DictReader(open(path, newline=""))
-            if r["model"] == model and r["task"] == "perception" and int(r["level"]) == level]
-    if not rows:
+    core, mu, truth = load_trials(path, model, level)
+    if not len(core):
         return None
-    mu = np.array([[float(r[f"mu_{j}"]) for j in JOINT_NAMES] for r in rows])
-    truth = np.array([[float(r[f"true_{j}"]) for j in JOINT_NAMES] for r in rows])
-    core = np.array([int(r["core"]) for r in rows])
     err = np.degrees(np.abs(mu - truth))
     gross = np.isfinite(err).all(axis=1) & (err > threshold).any(axis=1)
-    return len(rows), core[gross], mu[gross], truth[gross], err[gross]
+    return len(core), core[gross], mu[gross], truth[gross], err[gross]
 
 
 def main(argv=None) -> int:
