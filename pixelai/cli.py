@@ -1,4 +1,4 @@
-"""The ``pixelai`` command line: make-dataset, select-views, train, benchmark."""
+"""The ``pixelai`` command line: make-dataset, select-views, train, train-shading, benchmark."""
 
 from __future__ import annotations
 
@@ -69,6 +69,22 @@ def _train(args) -> int:
     dataset = args.dataset[0] if len(args.dataset) == 1 else args.dataset
     summary = train(dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
                     max_seconds=args.max_seconds, init=args.init)
+    print(json.dumps(summary, indent=2))
+    if args.export:
+        shutil.copyfile(Path(args.out) / "best.pt", args.export)
+        print(f"exported the best checkpoint to {args.export}")
+    return 0
+
+
+def _train_shading(args) -> int:
+    from renderers.shading_training import ShadingTrainConfig, train_shading
+
+    cfg = ShadingTrainConfig(lr=args.lr, batch_size=args.batch_size, max_steps=args.max_steps,
+                             eval_every=args.eval_every, test_fraction=args.test_fraction, eval_views=args.eval_views,
+                             seed=args.seed, threads=args.threads, channels=args.channels,
+                             dilations=tuple(args.dilations))
+    summary = train_shading(args.dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
+                            max_seconds=args.max_seconds)
     print(json.dumps(summary, indent=2))
     if args.export:
         shutil.copyfile(Path(args.out) / "best.pt", args.export)
@@ -178,6 +194,33 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--export", default=None, help="copy best.pt here when done (e.g. pixelai/checkpoints/decoder_sim.pt)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
+
+    s = sub.add_parser("train-shading", help="train the shaded silhouette model's ShadingNet (resumable)",
+                       description="Fit the correction a small CNN adds to the silhouette model's image (the "
+                                   "'shaded' forward model, renderers/learned_shading.py) to a dataset's views. "
+                                   "Rerunning with the same --out resumes from its last.pt; the best held-out "
+                                   "checkpoint is best.pt.")
+    s.add_argument("--dataset", nargs="+", required=True, help="dataset(s) from make-dataset, trained on as one")
+    s.add_argument("--out", default="runs/shading_sim", help="run directory (default: %(default)s)")
+    s.add_argument("--lr", type=float, default=1e-3,
+                   help="Adam learning rate at the start, decaying as a cosine to 0 at --max-steps (default: %(default)s)")
+    s.add_argument("--batch-size", type=int, default=64, help="mini-batch size (default: %(default)s)")
+    s.add_argument("--max-steps", type=int, default=4000, help="optimiser steps (default: %(default)s)")
+    s.add_argument("--eval-every", type=int, default=250,
+                   help="steps between held-out evaluations and saves (default: %(default)s)")
+    s.add_argument("--test-fraction", type=float, default=0.05, help="held-out share (default: %(default)s)")
+    s.add_argument("--eval-views", type=int, default=2000,
+                   help="held-out views each evaluation uses, spread over the held-out share (default: %(default)s)")
+    s.add_argument("--channels", type=int, default=16, help="channels of each hidden layer (default: %(default)s)")
+    s.add_argument("--dilations", type=int, nargs="+", default=[1, 2, 4, 8, 1, 2],
+                   help="one hidden 3x3 convolution per value, with that dilation (default: %(default)s)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and batches (default: %(default)s)")
+    s.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    s.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    s.add_argument("--max-seconds", type=float, default=None, help="stop cleanly after this long (resumable)")
+    s.add_argument("--export", default=None, help="copy best.pt here when done (e.g. pixelai/checkpoints/shading_sim.pt)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_train_shading)
 
     add_benchmark_parser(sub)
 

@@ -191,7 +191,9 @@ def evaluate_fixed_point(model: ConvDecoder, angles: torch.Tensor, images: torch
     return sum(pens) / len(angles), torch.rad2deg(torch.cat(deltas).mean(0)).tolist()
 
 
-def _plot_curve(history: dict, path: Path) -> None:
+def plot_loss_curve(history: dict, path: Path, *, target: float | None = 0.0015) -> None:
+    """history's train and test errors over the steps as a PNG at path (written atomically);
+    target: a dotted line at that error (None: none)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -203,7 +205,8 @@ def _plot_curve(history: dict, path: Path) -> None:
     ax.semilogy(history["step"], history["test"], label="test, MSE")
     if history.get("test_objective"):
         ax.semilogy(history["step"], history["test_objective"], label="test, training objective")
-    ax.axhline(0.0015, color="grey", ls=":", label="target 0.0015")
+    if target is not None:
+        ax.axhline(target, color="grey", ls=":", label=f"target {target}")
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("MSE per pixel" + (" / training objective" if history.get("test_objective") else ""))
     ax.legend(loc="upper left")
@@ -311,7 +314,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                            "dataset": dataset_key, "init": init, "history": json.dumps(history),
                            "order": order, "pos": pos}, last)
         atomic_text(out / "history.json", json.dumps(history))
-        _plot_curve(history, out / "loss_curve.png")
+        plot_loss_curve(history, out / "loss_curve.png")
 
     model.train()
     t_start = time.perf_counter() - elapsed
