@@ -74,6 +74,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
                          "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "
                          "pairs (0: off; default: decoder=2, the others off)")
+    ap.add_argument("--perception-coarse-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
+                    help="coarse to fine: perception first settles through a low-pass of this std (pixels), then "
+                         "through --perception-blur's; one value for every model or MODEL=PIXELS pairs (0: off; "
+                         "default: shaded=2, the others off)")
     ap.add_argument("--action-patience", type=int, default=30,
                     help="stop an action trial once its arm has been still this many steps (default: %(default)s)")
     ap.add_argument("--action-stall-window", type=int, default=0,
@@ -126,17 +130,20 @@ def config_from_args(args):
 
     options = parse_model_options(args.model_option, args.models)
 
-    blur = args.perception_blur
-    if blur is not None:
+    def per_model(values, flag):
+        if values is None:
+            return None
         try:
-            if len(blur) == 1 and "=" not in blur[0]:
-                blur = float(blur[0])
-            elif all("=" in text for text in blur):
-                blur = tuple((m, float(v)) for m, v in (text.split("=", 1) for text in blur))
-            else:
-                raise ValueError
+            if len(values) == 1 and "=" not in values[0]:
+                return float(values[0])
+            if all("=" in text for text in values):
+                return tuple((m, float(v)) for m, v in (text.split("=", 1) for text in values))
         except ValueError:
-            raise SystemExit(f"Expected --perception-blur PIXELS or MODEL=PIXELS pairs; got {blur}") from None
+            pass
+        raise SystemExit(f"Expected {flag} PIXELS or MODEL=PIXELS pairs; got {values}")
+
+    blur = per_model(args.perception_blur, "--perception-blur")
+    coarse = per_model(args.perception_coarse_blur, "--perception-coarse-blur")
 
     def pick(value, key, full):
         return value if value is not None else (QUICK[key] if args.quick else full)
@@ -154,7 +161,8 @@ def config_from_args(args):
                            action_limit_tol=args.action_limit_tol,
                            efference_copy=None if args.efference_copy is None else args.efference_copy == "on",
                            action_reperceive=args.action_reperceive,
-                           perception_blur=blur, action_patience=args.action_patience,
+                           perception_blur=blur, perception_coarse_blur=coarse,
+                           action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
                            noise_streams=args.noise_streams,
                            model_options=tuple(options))

@@ -38,6 +38,7 @@ from .trials import ADDED_TRIAL_SETTINGS, TrialConfig, load_or_build
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
 DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0}  # pixels, per model; the tuning set and the full benchmark (README)
+DEFAULT_COARSE_BLUR = {"shaded": 2.0}  # pixels, per model: its level-2 search (docs/shaded_silhouette.md)
 DEFAULT_LIMIT_TOL = 0.002  # rad, the action's hold at joint limits with method "newton" and action_error "goal" (README)
 
 
@@ -78,6 +79,10 @@ class BenchmarkConfig:
     perception sees its prediction error (pixelai.perceive's error_blur): a float for every model,
     or (model, pixels) pairs; None (default): DEFAULT_PERCEPTION_BLUR, 2 px for the decoder and
     off for the others. Recorded resolved, as the pairs of the run's models with a blur.
+    perception_coarse_blur: coarse to fine: each perception trial first settles with this blur
+    (pixels), then with the model's perception_blur (run_perception's coarse_blur; the action's
+    re-perception does not use it); as perception_blur, a float or (model, pixels) pairs; None
+    (default): DEFAULT_COARSE_BLUR, 2 px for the shaded silhouette and off for the others.
     action_patience, action_stall_window, action_stall_tol: when an action trial stops early
     (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
     its observed error to the goal not falling by action_stall_tol for that many steps.
@@ -110,6 +115,7 @@ class BenchmarkConfig:
     efference_copy: bool | None = None
     action_reperceive: int | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
+    perception_coarse_blur: float | tuple[tuple[str, float], ...] | None = None
     action_patience: int = 30
     action_stall_window: int = 0
     action_stall_tol: float = 0.02
@@ -178,7 +184,9 @@ class BenchmarkConfig:
                              f"trial still that long stops); got {self.action_reperceive}")
         if self.noise_streams not in ("trial", "chunk"):
             raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
-        object.__setattr__(self, "perception_blur", self._resolve_perception_blur())
+        object.__setattr__(self, "perception_blur", self._resolve_blur("perception_blur", DEFAULT_PERCEPTION_BLUR))
+        object.__setattr__(self, "perception_coarse_blur",
+                           self._resolve_blur("perception_coarse_blur", DEFAULT_COARSE_BLUR))
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -186,27 +194,33 @@ class BenchmarkConfig:
             if len(option) != 3 or option[0] not in self.models:
                 raise ValueError(f"Expected model options (model, key, value) for models {self.models}; got {option}")
 
-    def _resolve_perception_blur(self) -> tuple[tuple[str, float], ...]:
-        blur = self.perception_blur
+    def _resolve_blur(self, name: str, defaults: dict) -> tuple[tuple[str, float], ...]:
+        """A per-model blur setting (a float, (model, pixels) pairs or None for `defaults`) as the
+        pairs of the run's models with a blur."""
+        blur = getattr(self, name)
         if blur is None:
-            pairs = [(m, DEFAULT_PERCEPTION_BLUR[m]) for m in self.models if m in DEFAULT_PERCEPTION_BLUR]
+            pairs = [(m, defaults[m]) for m in self.models if m in defaults]
         elif isinstance(blur, (int, float)) and not isinstance(blur, bool):
             pairs = [(m, blur) for m in self.models]
         elif isinstance(blur, bool) or not isinstance(blur, (tuple, list)):
-            raise ValueError(f"Expected perception_blur >= 0 (pixels) or (model, pixels) pairs; got {blur!r}")
+            raise ValueError(f"Expected {name} >= 0 (pixels) or (model, pixels) pairs; got {blur!r}")
         else:
             pairs = [tuple(pair) for pair in blur]
             if any(len(pair) != 2 or pair[0] not in self.models for pair in pairs):
-                raise ValueError(f"Expected perception_blur pairs (model, pixels) for models {self.models}; got {blur!r}")
+                raise ValueError(f"Expected {name} pairs (model, pixels) for models {self.models}; got {blur!r}")
         for _, value in pairs:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"Expected perception_blur >= 0 (pixels); got {blur!r}")
+                raise ValueError(f"Expected {name} >= 0 (pixels); got {blur!r}")
         values = dict(pairs)
         return tuple((m, float(values[m])) for m in self.models if values.get(m, 0) > 0)
 
     def perception_blur_for(self, model: str) -> float:
         """The perception blur (pixels) of one model; 0: off."""
         return dict(self.perception_blur).get(model, 0.0)
+
+    def coarse_blur_for(self, model: str) -> float:
+        """The coarse stage's perception blur (pixels) of one model; 0: no coarse stage."""
+        return dict(self.perception_coarse_blur).get(model, 0.0)
 
     def options_for(self, model: str) -> dict[str, str]:
         """The load_forward_model options of one model."""
@@ -231,7 +245,8 @@ def _provenance(cfg: BenchmarkConfig) -> dict:
 ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 0.0, "action_blur_when_still": 0,
                   "action_blur_above": 0.0, "action_limit_tol": 0.0, "efference_copy": False, "action_reperceive": 0,
                   "noise_streams": "chunk",
-                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": []}
+                  "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": [],
+                  "perception_coarse_blur": []}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -273,7 +288,8 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     t0 = time.perf_counter()
     if task == "perception":
         res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
-                             method=cfg.method, error_blur=cfg.perception_blur_for(name), device=cfg.device)
+                             method=cfg.method, error_blur=cfg.perception_blur_for(name),
+                             coarse_blur=cfg.coarse_blur_for(name), device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,

@@ -30,11 +30,14 @@ def _forward_fill(history: np.ndarray) -> np.ndarray:
 
 def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarray, params: InferenceParams,
                    steps: int, *, early_exit: bool = True, method: str = "gradient", error_blur: float = 0.0,
-                   device="cpu") -> dict:
+                   coarse_blur: float = 0.0, device="cpu") -> dict:
     """images (B, 1, 56, 80), mu0 and q_true (B, 4) rad -> per-trial results and curves.
 
     method: the perception update, "gradient" (the paper) or "newton"; error_blur: the std
     (pixels) of the low-pass on the prediction error (see pixelai.perceive; 0: off).
+    coarse_blur > 0: coarse to fine, each trial first settles with that blur, then from there
+    with error_blur (each stage up to `steps`; steps counts both, the curves follow the joined
+    path for their first `steps` steps).
 
     Returns mu (B, 4), steps (B,), converged, failed (B,), visual_error (T, B) and
     joint_error (T, B) = ||mu_t - q_true||_2 in degrees (both carried forward after an exit).
@@ -42,13 +45,27 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
     x = torch.as_tensor(images, dtype=torch.float32, device=device)
     m0 = torch.as_tensor(mu0, dtype=torch.float32, device=device)
     res = perceive(model, x, m0, params, steps, history=True, early_exit=early_exit, method=method,
-                   error_blur=error_blur)
+                   error_blur=coarse_blur if coarse_blur > 0 else error_blur)
     mu_hist = res.mu_history.double().cpu().numpy()
+    err_hist = res.error_history.double().cpu().numpy()
+    out = {"mu": res.mu.double().cpu().numpy(), "steps": res.steps_run.cpu().numpy(),
+           "converged": res.converged.cpu().numpy(), "failed": res.failed.cpu().numpy(), "messages": list(res.messages)}
+    if coarse_blur > 0:
+        start = torch.where(res.failed[:, None], m0, res.mu)  # a failed trial stays failed
+        fine = perceive(model, x, start, params, steps, history=True, early_exit=early_exit, method=method,
+                        error_blur=error_blur)
+        first = out["steps"]
+        for b, s in enumerate(first.tolist()):  # the fine stage's path after the coarse one's steps
+            mu_hist[s:, b] = fine.mu_history[:steps - s, b].double().cpu().numpy()
+            err_hist[s:, b] = fine.error_history[:steps - s, b].double().cpu().numpy()
+        failed = out["failed"] | fine.failed.cpu().numpy()
+        mu = fine.mu.double().cpu().numpy()
+        mu[failed] = np.nan
+        out.update(mu=mu, steps=first + fine.steps_run.cpu().numpy(), converged=fine.converged.cpu().numpy() & ~failed,
+                   failed=failed, messages=out["messages"] + [f"fine stage: {m}" for m in fine.messages])
     joint_err = np.degrees(np.linalg.norm(mu_hist - q_true[None], axis=2))
-    return {"mu": res.mu.double().cpu().numpy(), "steps": res.steps_run.cpu().numpy(),
-            "converged": res.converged.cpu().numpy(), "failed": res.failed.cpu().numpy(),
-            "visual_error": _forward_fill(res.error_history.double().cpu().numpy()).astype(np.float32),
-            "joint_error": joint_err.astype(np.float32), "messages": list(res.messages)}
+    out.update(visual_error=_forward_fill(err_hist).astype(np.float32), joint_error=joint_err.astype(np.float32))
+    return out
 
 
 def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np.ndarray, params: InferenceParams,
