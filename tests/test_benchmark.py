@@ -194,6 +194,54 @@ def test_config_is_validated():
         BenchmarkConfig(models=("silhouette",), model_options=(("decoder", "path", "x.pt"),))
 
 
+def test_coarse_blur_defaults_to_the_shaded_silhouette_and_parses_from_the_command_line():
+    from pixelai.benchmark.cli import add_benchmark_parser, config_from_args
+
+    assert BenchmarkConfig(models=("decoder", "shaded")).perception_coarse_blur == (("shaded", 2.0),)
+    assert BenchmarkConfig().to_json()["perception_coarse_blur"] == []  # the decoder and the silhouette: off
+    cfg = BenchmarkConfig(models=("decoder", "shaded"), perception_coarse_blur=(("decoder", 3), ("shaded", 0)))
+    assert cfg.coarse_blur_for("decoder") == 3.0 and cfg.coarse_blur_for("shaded") == 0.0
+    with pytest.raises(ValueError, match="perception_coarse_blur >= 0"):
+        BenchmarkConfig(perception_coarse_blur=-1.0)
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_benchmark_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["benchmark", "--models", "shaded", "--perception-coarse-blur", "0"])
+    assert config_from_args(args).perception_coarse_blur == ()
+    args = parser.parse_args(["benchmark", "--models", "shaded", "--perception-coarse-blur", "shaded=x"])
+    with pytest.raises(SystemExit, match="--perception-coarse-blur PIXELS or MODEL=PIXELS"):
+        config_from_args(args)
+
+
+def test_coarse_to_fine_perception_settles_through_each_blur_in_turn():
+    import torch
+
+    from pixelai.benchmark.params import benchmark_params
+    from pixelai.benchmark.runner import run_perception
+    from pixelai.perception import perceive
+    from tests.toy_models import SmoothModel
+
+    model = SmoothModel(image_shape=(12, 16), seed=3).float().eval()
+    truth = np.array([[0.1, -0.05], [0.05, 0.1], [-0.1, 0.0]])
+    with torch.no_grad():
+        images = model(torch.tensor(truth, dtype=torch.float32)).numpy()
+    images = images + 0.05 * np.sin(np.arange(12 * 16).reshape(12, 16)).astype(np.float32)  # a misfit the blur
+    mu0 = truth + 0.15  # weighs otherwise, so the two stages' fixed points differ
+    params = benchmark_params("shaded", "perception", 2)
+    res = run_perception(model, images, mu0, truth, params, 200, method="newton", coarse_blur=2.0)
+    x, m0 = torch.tensor(images), torch.tensor(mu0, dtype=torch.float32)
+    coarse = perceive(model, x, m0, params, 200, history=True, early_exit=True, method="newton", error_blur=2.0)
+    fine = perceive(model, x, coarse.mu, params, 200, history=True, early_exit=True, method="newton")
+    assert np.allclose(res["mu"], fine.mu.double().numpy())
+    assert np.array_equal(res["steps"], (coarse.steps_run + fine.steps_run).numpy())
+    s = int(coarse.steps_run[0])
+    for t, mu in ((s - 1, coarse.mu_history[s - 1, 0]), (s, fine.mu_history[0, 0])):  # the joined path
+        assert res["joint_error"][t, 0] == pytest.approx(np.degrees(np.linalg.norm(mu.double().numpy() - truth[0])),
+                                                          rel=1e-5)
+    assert np.abs(coarse.mu - fine.mu).max() > 1e-4  # the fine stage moved
+
+
 def test_runs_recorded_before_the_start_rule_resume_with_it_off(tmp_path):
     from pixelai.benchmark.run import _check_config
 
@@ -501,6 +549,28 @@ def test_regression_action_success(reduced_run, key):
     res = reduced_run[2]["results"][key[0]]["action"][key[1]]
     assert res["failed"] == 0
     assert res["success_rate"] >= ACTION_MIN_SUCCESS[key], res["goal_error_deg"]
+
+
+@pytest.fixture(scope="module")
+def reduced_shaded_run(tmp_path_factory):
+    from pixelai.benchmark import run_benchmark
+
+    cfg = BenchmarkConfig(models=("shaded",), tasks=("perception",), levels=(1, 2), trials=TrialConfig(**REDUCED),
+                          perception_steps=60, chunk=6)
+    return run_benchmark(tmp_path_factory.mktemp("bench_shaded"), cfg, show_progress=False)
+
+
+# The shaded silhouette on the reduced run above (perception only, coarse to fine by default):
+# mean MAE SHADED_L1 / SHADED_L2 deg; the full run (README, results/s25_shaded_perc_seed0) measured
+# level 1 0.105 / 0.231 / 0.304 / 0.524 deg. The thresholds add a margin.
+SHADED_MAX_MAE = {"1": 0.5, "2": 0.5}
+
+
+@pytest.mark.parametrize("level", sorted(SHADED_MAX_MAE))
+def test_regression_shaded_perception_mae(reduced_shaded_run, level):
+    res = reduced_shaded_run["results"]["shaded"]["perception"][level]
+    assert res["failed"] == 0
+    assert res["mean_mae_deg"] <= SHADED_MAX_MAE[level], res["mae_deg"]
 
 
 def test_perception_error_breakdown_known_answer(monkeypatch):
