@@ -560,10 +560,11 @@ def reduced_shaded_run(tmp_path_factory):
     return run_benchmark(tmp_path_factory.mktemp("bench_shaded"), cfg, show_progress=False)
 
 
-# The shaded silhouette on the reduced run above (perception only, coarse to fine by default):
-# mean MAE SHADED_L1 / SHADED_L2 deg; the full run (README, results/s25_shaded_perc_seed0) measured
-# level 1 0.105 / 0.231 / 0.304 / 0.524 deg. The thresholds add a margin.
-SHADED_MAX_MAE = {"1": 0.5, "2": 0.5}
+# The shaded silhouette on the reduced run's trials (perception only, coarse to fine by default),
+# one thread: mean MAE 0.325 / 0.326 deg (levels 1 / 2; the decoder's 0.89 / 1.26 above). The full
+# runs (README, results/s25_shaded_c2f_L1 and _L2) measured mean MAE 0.261 / 0.419 deg. The
+# thresholds add a margin.
+SHADED_MAX_MAE = {"1": 0.45, "2": 0.45}
 
 
 @pytest.mark.parametrize("level", sorted(SHADED_MAX_MAE))
