@@ -62,6 +62,11 @@ class ShadingTrainConfig:
 RESUME_MAY_CHANGE = ("threads",)
 
 
+def _run_identity(config: dict) -> dict:
+    """The settings a resumed run must share with the saved one (tuples as the lists torch.load gives)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
+
+
 @torch.no_grad()
 def render_bases(silhouette: SilhouetteModel, angles: torch.Tensor, *, batch: int = 1000,
                  show_progress: bool = False) -> torch.Tensor:
@@ -119,13 +124,10 @@ def train_shading(dataset_paths, out_dir, cfg: ShadingTrainConfig = ShadingTrain
     gen = torch.Generator().manual_seed(cfg.seed)
     step, best, best_step, elapsed = 0, float("inf"), 0, 0.0
     history = {"step": [], "train": [], "test": []}
-    identity = {k: v for k, v in asdict(cfg).items() if k not in RESUME_MAY_CHANGE}
     last = out / "last.pt"
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=True)
-        theirs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in state["config"].items() if k not in RESUME_MAY_CHANGE}
-        ours = {k: (list(v) if isinstance(v, tuple) else v) for k, v in identity.items()}
-        if theirs != ours or state["dataset"] != dataset_key:
+        if _run_identity(state["config"]) != _run_identity(asdict(cfg)) or state["dataset"] != dataset_key:
             raise ValueError(f"Expected to resume {last} with the same config (up to {RESUME_MAY_CHANGE}) and datasets; "
                              f"got {state['config']} / {state['dataset']} there, {asdict(cfg)} / {dataset_key} now "
                              "(use another --out for a new run)")
