@@ -90,8 +90,10 @@ class ShadingNet(nn.Module):
     def _inputs(self, base: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
         b = base.shape[0]
         angles = (mu.to(base.dtype) - self.joint_min) * self.input_scale - 1.0
+        # channels-last: the CPU's convolutions of so few channels run about twice as fast in it
         return torch.cat([4.0 * base - 2.0, self.coords.expand(b, -1, -1, -1),
-                          angles[:, :, None, None].expand(-1, -1, *self.image_shape)], dim=1)
+                          angles[:, :, None, None].expand(-1, -1, *self.image_shape)],
+                         dim=1).contiguous(memory_format=torch.channels_last)
 
     def forward(self, base: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
         h = self._inputs(base.to(self.coords.dtype), mu)
@@ -111,14 +113,14 @@ class ShadingNet(nn.Module):
         t = h.new_zeros(b, n, *h.shape[1:])
         t[:, :, :1] = 4.0 * d_base
         t[:, :, 3:] = torch.diag_embed(self.input_scale.expand(b, n))[..., None, None]
-        t = t.flatten(0, 1)
+        t = t.flatten(0, 1).contiguous(memory_format=torch.channels_last)
         for i, conv in enumerate(self.convs):
             h = conv(h)
             t = nn.functional.conv2d(t, conv.weight, None, conv.stride, conv.padding, conv.dilation)
             if i < len(self.convs) - 1:
                 keep = h > 0
-                h = h * keep
-                t = (t.view(b, n, *t.shape[1:]) * keep[:, None]).flatten(0, 1)
+                h.mul_(keep)
+                t.view(b, n, *t.shape[1:]).mul_(keep[:, None])
         return h, t.view(b, n, *t.shape[1:])
 
 
