@@ -555,16 +555,20 @@ def test_regression_action_success(reduced_run, key):
 def reduced_shaded_run(tmp_path_factory):
     from pixelai.benchmark import run_benchmark
 
-    cfg = BenchmarkConfig(models=("shaded",), tasks=("perception",), levels=(1, 2), trials=TrialConfig(**REDUCED),
-                          perception_steps=60, chunk=6)
+    cfg = BenchmarkConfig(models=("shaded",), levels=(1, 2), trials=TrialConfig(**REDUCED),
+                          perception_steps=60, action_steps=700, chunk=6)
     return run_benchmark(tmp_path_factory.mktemp("bench_shaded"), cfg, show_progress=False)
 
 
-# The shaded silhouette on the reduced run's trials (perception only, coarse to fine by default),
-# one thread: mean MAE 0.325 / 0.326 deg (levels 1 / 2; the decoder's 0.89 / 1.26 above). The full
-# runs (README, results/s25_shaded_c2f_L1 and _L2) measured mean MAE 0.261 / 0.419 deg. The
-# thresholds add a margin.
+# The shaded silhouette on the reduced run's trials (perception coarse to fine by default), one
+# thread: perception mean MAE 0.327 / 0.325 deg (levels 1 / 2; the decoder's 0.89 / 1.26 above),
+# action success 6/6 and 6/6. Its action reaches the goal later than the decoder's (50 cores x 1
+# test, results/s26_action_50x1: median 466 steps at level 2 against the width-2 decoder's 372), so
+# it runs 700 steps here: in 400 its level 2 had 3/6. The full perception run
+# (results/s26_shaded_perc_full) measured mean MAE 0.261 / 0.418 deg; the action run above 98 % and
+# 98 % success. The thresholds add a margin (one trial for the action).
 SHADED_MAX_MAE = {"1": 0.45, "2": 0.45}
+SHADED_MIN_SUCCESS = {"1": 0.8, "2": 0.8}
 
 
 @pytest.mark.parametrize("level", sorted(SHADED_MAX_MAE))
@@ -572,6 +576,13 @@ def test_regression_shaded_perception_mae(reduced_shaded_run, level):
     res = reduced_shaded_run["results"]["shaded"]["perception"][level]
     assert res["failed"] == 0
     assert res["mean_mae_deg"] <= SHADED_MAX_MAE[level], res["mae_deg"]
+
+
+@pytest.mark.parametrize("level", sorted(SHADED_MIN_SUCCESS))
+def test_regression_shaded_action_success(reduced_shaded_run, level):
+    res = reduced_shaded_run["results"]["shaded"]["action"][level]
+    assert res["failed"] == 0
+    assert res["success_rate"] >= SHADED_MIN_SUCCESS[level], res["goal_error_deg"]
 
 
 def test_perception_error_breakdown_known_answer(monkeypatch):
