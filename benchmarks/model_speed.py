@@ -79,7 +79,6 @@ def main(argv=None) -> dict:
         for spec in models:
             print(f"  {spec:24s} {med[spec]:9.1f} ms  ({med[spec] / b:6.2f} ms per trial, "
                   f"{med[spec] / med[first]:5.2f}x {first})")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_text(args.out, json.dumps(report, indent=2))
     print(f"wrote {args.out}")
     return report
