@@ -56,8 +56,10 @@ def main(argv=None) -> dict:
     if min(args.batches) < 1 or args.repeats < 1 or args.threads < 1:
         ap.error(f"Expected batches, repeats and threads >= 1; got {args.batches}, {args.repeats}, {args.threads}")
     torch.set_num_threads(args.threads)
-    models = {spec: load_forward_model(name, **options).eval() for spec, (name, options)
-              in ((spec, parse_model(spec)) for spec in args.models)}
+    models = {}
+    for spec in args.models:
+        name, options = parse_model(spec)
+        models[spec] = load_forward_model(name, **options).eval()
     gen = torch.Generator().manual_seed(0)
     report = {"models": args.models, "threads": args.threads, "repeats": args.repeats,
               "machine": platform.platform(), "torch": torch.__version__, "batches": {}}
