@@ -214,6 +214,28 @@ def test_coarse_blur_defaults_to_the_shaded_silhouette_and_parses_from_the_comma
         config_from_args(args)
 
 
+def test_multi_start_is_validated_and_parses_from_the_command_line():
+    from pixelai.benchmark.run import candidate_seed
+    from pixelai.cli import build_parser
+    from pixelai.benchmark.cli import config_from_args
+
+    assert BenchmarkConfig().perception_starts == 1  # the paper's perception by default
+    for bad in (0, True, 1002):
+        with pytest.raises(ValueError, match="perception_starts an int in"):
+            BenchmarkConfig(perception_starts=bad)
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="perception_candidates an int >= 1"):
+            BenchmarkConfig(perception_candidates=bad)
+    with pytest.raises(ValueError, match="perception_start_separation >= 0"):
+        BenchmarkConfig(perception_start_separation=float("nan"))
+    args = build_parser().parse_args(["benchmark", "--perception-starts", "4", "--perception-candidates", "300",
+                                      "--perception-start-separation", "0.1"])
+    cfg = config_from_args(args)
+    assert (cfg.perception_starts, cfg.perception_candidates, cfg.perception_start_separation) == (4, 300, 0.1)
+    assert candidate_seed(cfg) == candidate_seed(BenchmarkConfig())  # from the trial seed alone
+    assert candidate_seed(BenchmarkConfig(trials=TrialConfig(seed=1))) != candidate_seed(cfg)
+
+
 def test_coarse_to_fine_perception_settles_through_each_blur_in_turn():
     import torch
 
@@ -263,7 +285,8 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     old = cfg.to_json()
     for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_blur_above",
                 "action_limit_tol", "efference_copy", "action_reperceive", "noise_streams", "action_patience",
-                "action_stall_window", "action_stall_tol", "perception_blur"):
+                "action_stall_window", "action_stall_tol", "perception_blur", "perception_starts",
+                "perception_candidates", "perception_start_separation"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values
@@ -286,6 +309,8 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
         _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="trial", perception_blur=0))
     with pytest.raises(ValueError, match="same configuration"):  # their perception had no blur
         _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="chunk"))
+    with pytest.raises(ValueError, match="same configuration"):  # they perceived from the test pose alone
+        _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="chunk", perception_blur=0, perception_starts=4))
     with pytest.raises(ValueError, match="same configuration"):  # they stopped by the still rule alone
         _check_config(tmp_path, BenchmarkConfig(**off, noise_streams="chunk", perception_blur=0, action_stall_window=100))
 

@@ -78,6 +78,17 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="coarse to fine: perception first settles through a low-pass of this std (pixels), then "
                          "through --perception-blur's; one value for every model or MODEL=PIXELS pairs (0: off; "
                          "default: shaded=2, the others off)")
+    ap.add_argument("--perception-starts", type=int, default=1, metavar="K",
+                    help="multi-start perception (an extension, pixelai.multi_start): each trial also starts from "
+                         "K - 1 poses screened from --perception-candidates poses of the authors' Gaussian, and "
+                         "keeps the start of lowest final visual error; 1: the test pose alone, the paper "
+                         "(default: %(default)s)")
+    ap.add_argument("--perception-candidates", type=int, default=1000, metavar="C",
+                    help="with --perception-starts: the poses screened, drawn from a stream of --seed "
+                         "(default: %(default)s)")
+    ap.add_argument("--perception-start-separation", type=float, default=0.2, metavar="RAD",
+                    help="with --perception-starts: the least distance (rad, max over the joints) of each extra "
+                         "start from the test pose and from the others (default: %(default)s)")
     ap.add_argument("--action-patience", type=int, default=30,
                     help="stop an action trial once its arm has been still this many steps (default: %(default)s)")
     ap.add_argument("--action-stall-window", type=int, default=0,
@@ -162,6 +173,8 @@ def config_from_args(args):
                            efference_copy=None if args.efference_copy is None else args.efference_copy == "on",
                            action_reperceive=args.action_reperceive,
                            perception_blur=blur, perception_coarse_blur=coarse,
+                           perception_starts=args.perception_starts, perception_candidates=args.perception_candidates,
+                           perception_start_separation=args.perception_start_separation,
                            action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
                            noise_streams=args.noise_streams,

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit
 from ..inference_params import nonnegative, nonnegative_int
+from ..multi_start import prior_candidates
 from ..registry import load_forward_model
 from .metrics import summarise_action, summarise_perception
 from .params import benchmark_params
@@ -83,6 +84,12 @@ class BenchmarkConfig:
     (pixels), then with the model's perception_blur (run_perception's coarse_blur; the action's
     re-perception does not use it); as perception_blur, a float or (model, pixels) pairs; None
     (default): DEFAULT_COARSE_BLUR, 2 px for the shaded silhouette and off for the others.
+    perception_starts: multi-start perception (pixelai.multi_start, an extension): each perception
+    trial starts from its test pose and from perception_starts - 1 more poses, screened from
+    perception_candidates poses of the authors' Gaussian (drawn from a stream of the trial seed, the
+    same for every chunk and level) and at least perception_start_separation rad apart (max over
+    the joints); it keeps the start whose final belief has the lowest visual error. 1 (default):
+    the test pose alone, the paper's perception. The action's re-perception does not use it.
     action_patience, action_stall_window, action_stall_tol: when an action trial stops early
     (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
     its observed error to the goal not falling by action_stall_tol for that many steps.
@@ -116,6 +123,9 @@ class BenchmarkConfig:
     action_reperceive: int | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     perception_coarse_blur: float | tuple[tuple[str, float], ...] | None = None
+    perception_starts: int = 1
+    perception_candidates: int = 1000
+    perception_start_separation: float = 0.2
     action_patience: int = 30
     action_stall_window: int = 0
     action_stall_tol: float = 0.02
@@ -187,6 +197,15 @@ class BenchmarkConfig:
         object.__setattr__(self, "perception_blur", self._resolve_blur("perception_blur", DEFAULT_PERCEPTION_BLUR))
         object.__setattr__(self, "perception_coarse_blur",
                            self._resolve_blur("perception_coarse_blur", DEFAULT_COARSE_BLUR))
+        if isinstance(self.perception_candidates, bool) or not isinstance(self.perception_candidates, int) \
+                or self.perception_candidates < 1:
+            raise ValueError(f"Expected perception_candidates an int >= 1 (poses); got {self.perception_candidates!r}")
+        if isinstance(self.perception_starts, bool) or not isinstance(self.perception_starts, int) \
+                or not 1 <= self.perception_starts <= self.perception_candidates + 1:
+            raise ValueError(f"Expected perception_starts an int in [1, perception_candidates + 1 = "
+                             f"{self.perception_candidates + 1}]; got {self.perception_starts!r}")
+        object.__setattr__(self, "perception_start_separation",
+                           nonnegative(self.perception_start_separation, "perception_start_separation", "rad"))
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -246,7 +265,8 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "action_blur_above": 0.0, "action_limit_tol": 0.0, "efference_copy": False, "action_reperceive": 0,
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": [],
-                  "perception_coarse_blur": []}
+                  "perception_coarse_blur": [], "perception_starts": 1, "perception_candidates": 1000,
+                  "perception_start_separation": 0.2}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -279,6 +299,12 @@ def _noise_seed(cfg: BenchmarkConfig, level: int, chunk: int, rows: np.ndarray):
             for row in rows]
 
 
+def candidate_seed(cfg: BenchmarkConfig) -> int:
+    """The seed of the multi-start's candidate poses, from the trial seed only (a stream apart from
+    the trial set's and the camera noise's)."""
+    return int(np.random.SeedSequence([cfg.trials.seed], spawn_key=(2,)).generate_state(1)[0])
+
+
 def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     target, starts = trials.trials(level)
     target, starts = target[rows], starts[rows]
@@ -289,7 +315,10 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     if task == "perception":
         res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
                              method=cfg.method, error_blur=cfg.perception_blur_for(name),
-                             coarse_blur=cfg.coarse_blur_for(name), device=cfg.device)
+                             coarse_blur=cfg.coarse_blur_for(name), starts=cfg.perception_starts,
+                             candidates=prior_candidates(cfg.perception_candidates, seed=candidate_seed(cfg))
+                             if cfg.perception_starts > 1 else None,
+                             separation=cfg.perception_start_separation, device=cfg.device)
     else:
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
@@ -458,6 +487,10 @@ def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
     for name, task, level, r in iter_results(out, cfg):
         if task == "perception":
             s = summarise_perception(r["mu"], r["truth"], r["steps"], r["failed"])
+            if "start_index" in r:
+                s["multi_start"] = {"starts": cfg.perception_starts,
+                                    "kept_another_start": float(np.mean(r["start_index"] > 0)),
+                                    "steps_all_median": float(np.median(r["steps_all"]))}
         else:
             s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
         s["seconds"] = float(np.sum(r["seconds"]))

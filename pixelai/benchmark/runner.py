@@ -15,6 +15,7 @@ import torch
 
 from ..agent import ActiveInferenceAgent
 from ..inference_params import InferenceParams
+from ..multi_start import best_start, screen_starts, visual_error
 from ..perception import perceive
 from .stopping import ActionStop
 
@@ -30,7 +31,8 @@ def _forward_fill(history: np.ndarray) -> np.ndarray:
 
 def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarray, params: InferenceParams,
                    steps: int, *, early_exit: bool = True, method: str = "gradient", error_blur: float = 0.0,
-                   coarse_blur: float = 0.0, device="cpu") -> dict:
+                   coarse_blur: float = 0.0, starts: int = 1, candidates: torch.Tensor | None = None,
+                   separation: float = 0.2, device="cpu") -> dict:
     """images (B, 1, 56, 80), mu0 and q_true (B, 4) rad -> per-trial results and curves.
 
     method: the perception update, "gradient" (the paper) or "newton"; error_blur: the std
@@ -38,12 +40,45 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
     coarse_blur > 0: coarse to fine, each trial first settles with that blur, then from there
     with error_blur (each stage up to `steps`; steps counts both, the curves follow the joined
     path for their first `steps` steps).
+    starts > 1: multi-start (pixelai.multi_start): mu0 and the starts - 1 poses of `candidates`
+    (C, 4) rad that screen_starts picks (through the first stage's blur, `separation` rad apart)
+    are each perceived; every trial keeps the one whose final belief has the lowest visual error
+    through error_blur.
 
     Returns mu (B, 4), steps (B,), converged, failed (B,), visual_error (T, B) and
-    joint_error (T, B) = ||mu_t - q_true||_2 in degrees (both carried forward after an exit).
+    joint_error (T, B) = ||mu_t - q_true||_2 in degrees (both carried forward after an exit); with
+    starts > 1 these are the kept start's, and also start_index (B,) (0: mu0) and steps_all (B,),
+    the steps of all its starts together.
     """
     x = torch.as_tensor(images, dtype=torch.float32, device=device)
     m0 = torch.as_tensor(mu0, dtype=torch.float32, device=device)
+    if isinstance(starts, bool) or not isinstance(starts, int) or starts < 1:
+        raise ValueError(f"Expected starts an int >= 1; got {starts!r}")
+    if starts == 1:
+        return _perceive_once(model, x, m0, q_true, params, steps, early_exit=early_exit, method=method,
+                              error_blur=error_blur, coarse_blur=coarse_blur)
+    if candidates is None:
+        raise ValueError(f"Expected candidates (C, 4) rad with starts={starts}; got None")
+    batch = len(m0)
+    first = screen_starts(model, x, m0, candidates.to(m0), starts, separation=separation,
+                          error_blur=coarse_blur if coarse_blur > 0 else error_blur)
+    x_all = x.repeat_interleave(starts, dim=0)
+    res = _perceive_once(model, x_all, first.reshape(batch * starts, -1), np.repeat(q_true, starts, axis=0), params,
+                         steps, early_exit=early_exit, method=method, error_blur=error_blur, coarse_blur=coarse_blur)
+    final = torch.as_tensor(res["mu"], dtype=torch.float32, device=device)
+    errors = visual_error(model, x_all, final, error_blur=error_blur).reshape(batch, starts)
+    pick = best_start(errors).cpu().numpy()
+    kept = np.arange(batch) * starts + pick
+    out = {key: res[key][kept] for key in ("mu", "steps", "converged", "failed")}
+    out.update(visual_error=res["visual_error"][:, kept], joint_error=res["joint_error"][:, kept],
+               start_index=pick, steps_all=res["steps"].reshape(batch, starts).sum(axis=1),
+               messages=[f"multi-start (trial x {starts} + start): {m}" for m in res["messages"]])
+    return out
+
+
+def _perceive_once(model, x: torch.Tensor, m0: torch.Tensor, q_true: np.ndarray, params: InferenceParams,
+                   steps: int, *, early_exit: bool, method: str, error_blur: float, coarse_blur: float) -> dict:
+    """run_perception from one start per trial."""
     res = perceive(model, x, m0, params, steps, history=True, early_exit=early_exit, method=method,
                    error_blur=coarse_blur if coarse_blur > 0 else error_blur)
     mu_hist = res.mu_history.double().cpu().numpy()

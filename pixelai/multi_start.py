@@ -1,0 +1,136 @@
+"""Multi-start perception (an extension): screen poses of a prior, perceive from the best, keep the lowest error.
+
+Perception descends the free energy from one start, so when the start is far from the truth (the
+paper's level 3: the belief starts at another pose) it can settle in a local minimum. This adds a
+global step before the local one:
+
+1. `prior_candidates`: C poses drawn once from a prior over the arm's configurations (by default
+   the authors' Gaussian, the distribution the benchmark's poses come from), within the limits;
+2. `screen_starts`: one forward pass of the candidates scores each against every observation by
+   the mean squared prediction error through perception's low-pass; the best ones, each at least
+   `separation` (rad, max over the joints) from the start and from every one chosen before it, so
+   that they do not all lie in one basin, join the start;
+3. perception runs from every start, batched; `best_start` keeps, for each observation, the start
+   whose final belief has the lowest `visual_error` (the free energy up to constants: the same
+   image and the same Sigma_v). The start itself is always among them, so the kept belief's error
+   is never above that of the single-start perception.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+from .image_blur import GaussianBlur
+from .perception import check_beliefs, check_images, eval_mode, sensory_form
+
+MAX_DRAWS_PER_CANDIDATE = 100
+
+
+def prior_candidates(count: int, *, seed: int, mean=NAO_GAUSSIAN_MEAN, cov=NAO_GAUSSIAN_COV,
+                     joint_names=JOINT_NAMES) -> torch.Tensor:
+    """(count, n) float32 poses (rad) drawn from the Gaussian (mean (n,), cov (n, n)) with the
+    generator seeded by `seed`, redrawn until within JOINT_LIMITS of joint_names."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"Expected count an int >= 1; got {count!r}")
+    mean, cov = np.asarray(mean, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+    n = len(joint_names)
+    if mean.shape != (n,) or cov.shape != (n, n):
+        raise ValueError(f"Expected mean ({n},) and cov ({n}, {n}) for joints {tuple(joint_names)}; "
+                         f"got {mean.shape} and {cov.shape}")
+    limits = np.array([JOINT_LIMITS.get(name, (-math.inf, math.inf)) for name in joint_names])
+    rng = np.random.default_rng(seed)
+    kept: list[np.ndarray] = []
+    for _ in range(MAX_DRAWS_PER_CANDIDATE):
+        q = rng.multivariate_normal(mean, cov, size=count)
+        kept += list(q[np.all((q >= limits[:, 0]) & (q <= limits[:, 1]), axis=1)])
+        if len(kept) >= count:
+            return torch.tensor(np.array(kept[:count]), dtype=torch.float32)
+    raise ValueError(f"Expected a prior with mass inside the joint limits; {len(kept)} of "
+                     f"{MAX_DRAWS_PER_CANDIDATE * count} draws fell inside")
+
+
+def _flat_sensory(model, images: torch.Tensor | None, mu: torch.Tensor | None, blur: GaussianBlur | None,
+                  batch_size: int) -> torch.Tensor:
+    """The observations (images) or the predictions at mu in the model's sensory form, through the
+    blur, flattened to (B, P)."""
+    module, observe = sensory_form(model)
+    if images is not None:
+        out = images if observe is None else observe(images)
+        out = out if blur is None else blur(out)
+        return out.reshape(len(out), -1)
+    parts = []
+    with eval_mode(model), torch.no_grad():
+        for start in range(0, len(mu), batch_size):
+            g = module(mu[start:start + batch_size])
+            g = g if blur is None else blur(g)
+            parts.append(g.reshape(len(g), -1))
+    return torch.cat(parts)
+
+
+def _blur(error_blur: float) -> GaussianBlur | None:
+    if isinstance(error_blur, bool) or not isinstance(error_blur, (int, float)) \
+            or not (math.isfinite(error_blur) and error_blur >= 0):
+        raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
+    return GaussianBlur(error_blur) if error_blur > 0 else None
+
+
+def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, batch_size: int = 256) -> torch.Tensor:
+    """(B,) mean squared prediction error of beliefs mu (B, n) rad on images (B, 1, H, W) in [0, 1],
+    through a Gaussian low-pass of std error_blur pixels (0: none), in the model's sensory form
+    (FusedModel: its likelihood's channels at the fixed precisions). NaN beliefs give NaN."""
+    mu = torch.as_tensor(mu)
+    bad = ~torch.isfinite(mu).all(dim=1)
+    safe = check_beliefs(model, torch.where(bad[:, None], torch.zeros_like(mu), mu), name="mu", clamp_to_limits=False)
+    x = check_images(model, images, safe)
+    blur = _blur(error_blur)
+    e = _flat_sensory(model, x, None, blur, batch_size) - _flat_sensory(model, None, safe, blur, batch_size)
+    return torch.where(bad, torch.full_like(e[:, 0], math.nan), e.pow(2).mean(dim=1))
+
+
+def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, count: int, *,
+                  error_blur: float = 0.0, separation: float = 0.2, batch_size: int = 256) -> torch.Tensor:
+    """(B, count, n) starting beliefs (rad): mu0 (B, n) first, then the count - 1 candidates (C, n)
+    whose predicted images are nearest each observation (images (B, 1, H, W) in [0, 1]; mean
+    squared error through a low-pass of std error_blur pixels), best first, each at least
+    `separation` rad (max over the joints) from mu0 and from the ones before it. Where fewer
+    candidates are that far apart, the rest repeat the nearest of all."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"Expected count an int >= 1; got {count!r}")
+    if not (math.isfinite(separation) and separation >= 0):
+        raise ValueError(f"Expected separation >= 0 (rad); got {separation!r}")
+    mu0 = check_beliefs(model, mu0)
+    candidates = check_beliefs(model, torch.as_tensor(candidates).to(mu0), name="candidates")
+    if count > 1 and len(candidates) < count - 1:
+        raise ValueError(f"Expected at least count - 1 = {count - 1} candidates; got {len(candidates)}")
+    x = check_images(model, images, mu0)
+    starts = [mu0]
+    if count > 1:
+        blur = _blur(error_blur)
+        obs = _flat_sensory(model, x, None, blur, batch_size).double()
+        pred = _flat_sensory(model, None, candidates, blur, batch_size).double()
+        scores = (obs.pow(2).sum(1, keepdim=True) + pred.pow(2).sum(1)[None] - 2 * obs @ pred.T)  # (B, C)
+        fallback = candidates[scores.argmin(dim=1)]
+
+        def near(pose: torch.Tensor) -> torch.Tensor:  # (B, n) -> (B, C): candidates within the separation
+            return (candidates[None] - pose[:, None]).abs().amax(dim=2) < separation
+
+        blocked = near(mu0)
+        for _ in range(count - 1):
+            masked = scores.masked_fill(blocked, math.inf)
+            best = masked.argmin(dim=1)
+            pick = torch.where(torch.isinf(masked.gather(1, best[:, None])), fallback, candidates[best])
+            starts.append(pick)
+            blocked = blocked | near(pick)
+    return torch.stack(starts, dim=1)
+
+
+def best_start(errors: torch.Tensor) -> torch.Tensor:
+    """errors (B, K), each trial's final visual error from each of its K starts (NaN: the start
+    failed) -> (B,) int64 index of the lowest; a trial whose every start failed gets 0."""
+    if errors.ndim != 2 or errors.shape[1] < 1:
+        raise ValueError(f"Expected errors of shape (B, K) with K >= 1; got {tuple(errors.shape)}")
+    return torch.nan_to_num(errors, nan=math.inf).argmin(dim=1)

@@ -1,0 +1,116 @@
+"""Multi-start perception: the prior's candidates, the screening, the choice, and a toy with local minima."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pixelai import ForwardModel
+from pixelai.constants import JOINT_LIMITS, JOINT_NAMES
+from pixelai.multi_start import best_start, prior_candidates, screen_starts, visual_error
+from tests.toy_models import TWO_JOINTS, LinearModel
+
+
+class WavyModel(ForwardModel):
+    """Half the pixels 0.5 + 0.3 sin(5 mu_0 + phase), the other half linear in mu_0 and mu_1, so
+    the visual error has its global minimum at the truth and local ones about 2 pi / 5 rad away in
+    mu_0, each a little higher (the linear pixels)."""
+
+    def __init__(self):
+        super().__init__()
+        self.joint_names = TWO_JOINTS
+        self.image_shape = (4, 5)
+        self.register_buffer("phase", torch.linspace(0, math.pi, 10, dtype=torch.float64))
+        gen = torch.Generator().manual_seed(0)
+        self.register_buffer("A", (torch.rand(10, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
+
+    def predict(self, mu):
+        waves = 0.5 + 0.3 * torch.sin(5 * mu[:, :1] + self.phase.to(mu.dtype))
+        linear = 0.5 + mu @ self.A.T.to(mu.dtype)
+        return torch.cat([waves, linear], dim=1).reshape(-1, 1, *self.image_shape)
+
+
+def test_prior_candidates_are_seeded_and_within_the_limits():
+    a, b = prior_candidates(500, seed=3), prior_candidates(500, seed=3)
+    assert a.shape == (500, 4) and a.dtype == torch.float32 and torch.equal(a, b)
+    assert not torch.equal(a, prior_candidates(500, seed=4))
+    limits = torch.tensor([JOINT_LIMITS[n] for n in JOINT_NAMES], dtype=torch.float32)
+    assert bool(((a >= limits[:, 0]) & (a <= limits[:, 1])).all())
+    assert a[:, 2].std() > a[:, 0].std()  # ElbowYaw's variance (0.24) the Gaussian's largest, ShoulderPitch's 0.05
+    with pytest.raises(ValueError, match="count an int >= 1"):
+        prior_candidates(0, seed=0)
+    with pytest.raises(ValueError, match=r"mean \(4,\) and cov \(4, 4\)"):
+        prior_candidates(5, seed=0, mean=(0.0, 0.0))
+    with pytest.raises(ValueError, match="mass inside the joint limits"):
+        prior_candidates(5, seed=0, mean=(9.0, 0.0, 0.0, 0.0))
+
+
+def test_visual_error_is_the_blurred_mean_squared_error():
+    from pixelai.image_blur import GaussianBlur
+
+    model = LinearModel(image_shape=(8, 10)).float()
+    truth = torch.tensor([[0.1, -0.2], [0.0, 0.05]])
+    images = model(truth)
+    mu = truth + torch.tensor([[0.05, 0.0], [0.0, -0.1]])
+    assert torch.allclose(visual_error(model, images, truth), torch.zeros(2), atol=1e-12)
+    blur = GaussianBlur(1.5)
+    manual = blur(images - model(mu)).pow(2).mean(dim=(1, 2, 3))
+    assert torch.allclose(visual_error(model, images, mu, error_blur=1.5), manual, rtol=1e-5)
+    nan_row = visual_error(model, images, torch.tensor([[0.1, -0.2], [math.nan, 0.0]]))
+    assert nan_row[0] == 0 and math.isnan(nan_row[1])
+    with pytest.raises(ValueError, match="error_blur >= 0"):
+        visual_error(model, images, mu, error_blur=-1.0)
+    with pytest.raises(ValueError, match=r"images of shape \(B=2, 1, 8, 10\)"):
+        visual_error(model, images[:, :, :4], mu)
+
+
+def test_screening_keeps_the_start_and_finds_the_nearest_candidates_apart():
+    model = WavyModel().float()
+    truth = torch.tensor([[0.3, 0.1], [-0.4, 0.0]])
+    images = model(truth)
+    mu0 = torch.tensor([[-1.0, 0.0], [1.0, 0.0]])
+    grid = torch.stack(torch.meshgrid(torch.linspace(-1.5, 1.5, 31), torch.linspace(-0.3, 0.3, 7), indexing="ij"),
+                       dim=-1).reshape(-1, 2)
+    starts = screen_starts(model, images, mu0, grid, 4, separation=0.25)
+    assert starts.shape == (2, 4, 2) and torch.equal(starts[:, 0], mu0)
+    assert torch.allclose(starts[:, 1], truth, atol=0.051)  # the grid's nearest pose (0.1 x 0.1 rad cells)
+    for b in range(2):
+        apart = (starts[b, :, None] - starts[b, None]).abs().amax(dim=2) + torch.eye(4) * 9
+        assert bool((apart >= 0.25).all())
+    assert torch.equal(screen_starts(model, images, mu0, grid, 1), mu0[:, None])
+    with pytest.raises(ValueError, match="at least count - 1 = 3 candidates"):
+        screen_starts(model, images, mu0, grid[:2], 4)
+    with pytest.raises(ValueError, match="candidates within the joint limits"):
+        screen_starts(model, images, mu0, grid + 5.0, 2)
+
+
+def test_best_start_skips_failed_starts():
+    errors = torch.tensor([[0.3, 0.1, math.nan], [math.nan, math.nan, math.nan], [0.2, 0.5, 0.2]])
+    assert best_start(errors).tolist() == [1, 0, 0]
+    with pytest.raises(ValueError, match=r"\(B, K\) with K >= 1"):
+        best_start(torch.zeros(3))
+
+
+def test_multi_start_perception_leaves_a_local_minimum_that_one_start_stays_in():
+    from pixelai.benchmark.params import benchmark_params
+    from pixelai.benchmark.runner import run_perception
+
+    model = WavyModel().float()
+    truth = np.array([[0.3, 0.1], [-0.4, 0.0]])
+    images = model(torch.tensor(truth, dtype=torch.float32)).numpy()
+    mu0 = truth + [[2 * math.pi / 5, 0.0], [-2 * math.pi / 5, 0.0]]  # the next basins in mu_0
+    params = benchmark_params("shaded", "perception", 3)
+    one = run_perception(model, images, mu0, truth, params, 300, method="newton")
+    assert np.all(np.abs(one["mu"][:, 0] - truth[:, 0]) > 1.0)  # stuck a basin away
+    cands = prior_candidates(200, seed=0, mean=(0.0, 0.0), cov=((0.5, 0.0), (0.0, 0.01)), joint_names=TWO_JOINTS)
+    multi = run_perception(model, images, mu0, truth, params, 300, method="newton", starts=3, candidates=cands)
+    assert np.allclose(multi["mu"], truth, atol=1e-3)
+    assert multi["start_index"].tolist() != [0, 0] and np.all(multi["steps_all"] >= multi["steps"])
+    assert multi["joint_error"].shape == one["joint_error"].shape and multi["joint_error"][-1].max() < 0.1
+    again = run_perception(model, images, mu0, truth, params, 300, method="newton", starts=3, candidates=cands)
+    assert np.array_equal(again["mu"], multi["mu"])  # deterministic
+    with pytest.raises(ValueError, match="candidates"):
+        run_perception(model, images, mu0, truth, params, 300, method="newton", starts=3)
+    with pytest.raises(ValueError, match="starts an int >= 1"):
+        run_perception(model, images, mu0, truth, params, 300, method="newton", starts=0)
