@@ -139,6 +139,16 @@ class ActiveInferenceAgent:
     so it can end degrees from the arm; the action's Jacobian, taken there, then sees no way down
     the error left (J^T (x - rho) = 0 with x != rho) and the arm stops short of the goal. Taken
     at the arm's perceived pose the Jacobian does (README).
+    goal_mu_tol (rad; with reset's goal_mu, an extension): reset(mu0, goal, goal_mu=...) gives the
+    agent an estimate of the goal's joint angles, e.g. perception of the goal image itself (the
+    benchmark's action_goal_inference). Each trial then first drives its arm the joint space's way
+    to goal_mu (its action's displacement mu - goal_mu instead of the image's Newton displacement,
+    the same clamp, gains and clip; the attractor on its belief off, so that the belief follows the
+    arm, by perception and the efference copy, instead of running ahead of it) until its belief is
+    within goal_mu_tol of goal_mu (max over the joints), and from then on acts on the error to the
+    goal image as before (its trust window restarting). Far from the goal the image's error says little about the way there (the arm's
+    silhouette may not overlap the goal's); goal_mu, found by a global search, does. Newton with
+    action_error "goal" only.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
@@ -148,7 +158,8 @@ class ActiveInferenceAgent:
                  max_step: float = 0.05, action_error: str = "prediction", action_ridge: float = 0.0,
                  action_trust_window: int = 0, action_trust_floor: float = 2e-5, action_blur: float = 0.0,
                  action_blur_when_still: int = 0, action_blur_above: float = 0.0, action_limit_tol: float = 0.0,
-                 efference_copy: bool = False, reperceive_when_still: int = 0, reperceive_blur: float = 0.0):
+                 efference_copy: bool = False, reperceive_when_still: int = 0, reperceive_blur: float = 0.0,
+                 goal_mu_tol: float = 0.05):
         if not isinstance(params, InferenceParams):
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
@@ -198,6 +209,7 @@ class ActiveInferenceAgent:
         reperceive_when_still = nonnegative_int(reperceive_when_still, "reperceive_when_still", "steps")
         self.reperceive_when_still = reperceive_when_still
         self.reperceive_blur = nonnegative(reperceive_blur, "reperceive_blur", "pixels")
+        self.goal_mu_tol = nonnegative(goal_mu_tol, "goal_mu_tol", "rad")
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window
@@ -215,6 +227,8 @@ class ActiveInferenceAgent:
         self.mu: torch.Tensor | None = None
         self.a: torch.Tensor | None = None
         self.goal: torch.Tensor | None = None
+        self.goal_mu: torch.Tensor | None = None
+        self._far: torch.Tensor | None = None
         self.sigma_v: torch.Tensor | None = None
         self.adapted: torch.Tensor | None = None
         self.failed: torch.Tensor | None = None
@@ -223,12 +237,23 @@ class ActiveInferenceAgent:
         self.messages: list[str] = []
         self.steps = 0
 
-    def reset(self, mu0: torch.Tensor, goal=None) -> None:
+    def reset(self, mu0: torch.Tensor, goal=None, goal_mu: torch.Tensor | None = None) -> None:
         """Start B trials: belief mu0 (B, n) rad, velocity 0, optional goal image rho.
 
         goal: (B, 1, H, W) in [0, 1], or (1, 1, H, W) shared by all trials; None: no attractor.
+        goal_mu: (B, n) rad, an estimate of the goal's joint angles (see goal_mu_tol); needs a
+        goal, method "newton" and action_error "goal".
         """
         mu0 = check_beliefs(self.model, mu0, clamp_to_limits=self.clamp_to_limits)
+        if goal_mu is not None:
+            if goal is None or self.method != "newton" or self.action_error != "goal":
+                raise ValueError("Expected goal_mu only with a goal image, method='newton' and action_error='goal'; "
+                                 f"got goal={'None' if goal is None else 'an image'}, method={self.method!r}, "
+                                 f"action_error={self.action_error!r}")
+            goal_mu = check_beliefs(self.model, goal_mu, name="goal_mu", clamp_to_limits=self.clamp_to_limits)
+            if goal_mu.shape != mu0.shape:
+                raise ValueError(f"Expected goal_mu shaped like mu0 {tuple(mu0.shape)}; got {tuple(goal_mu.shape)}")
+            goal_mu = goal_mu.to(mu0)
         self._scale = gradient_scale(self.model, self.gradient_space, mu0)
         self._bounds = joint_bounds(self.model, mu0) if self.clamp_to_limits else None
         if goal is not None:
@@ -240,6 +265,8 @@ class ActiveInferenceAgent:
                 goal = self._observe(goal)
         batch = mu0.shape[0]
         self.mu, self.a, self.goal = mu0.clone(), torch.zeros_like(mu0), goal
+        self.goal_mu = goal_mu
+        self._far = None if goal_mu is None else (mu0 - goal_mu).abs().amax(dim=1) > self.goal_mu_tol
         self.sigma_v = torch.full((batch,), self.params.sigma_v, dtype=mu0.dtype, device=mu0.device)
         self.adapted = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
         self.failed = torch.zeros(batch, dtype=torch.bool, device=mu0.device)
@@ -321,8 +348,12 @@ class ActiveInferenceAgent:
                     drive = None if e_rho is None else solve_metric(jac_rho, grad_rho, ridge=ridge)
                     if drive is not None and self.action_limit_tol:
                         drive = self._hold_at_limits(mu, drive, jac_rho, grad_rho, ridge)
+                    if drive is not None and self.goal_mu is not None:  # far from goal_mu: its way in joint space
+                        drive = torch.where(live(self._far)[:, None], mu.detach() - live(self.goal_mu), drive)
                     term = shift.clamp(-self.max_step, self.max_step) / sigma[:, None]
                     attr = None if pull is None else p.beta * pull.clamp(-self.max_step, self.max_step) / p.sigma_mu
+                    if attr is not None and self.goal_mu is not None:  # the arm leads there, the belief follows it
+                        attr = torch.where(live(self._far)[:, None], torch.zeros_like(attr), attr)
                     act = term if drive is None else drive.clamp(-self.max_step, self.max_step) / sigma[:, None]
                 else:
                     term = perception_term(g, leaf, e_v, sigma, retain_graph=with_attractor or more)
@@ -350,6 +381,8 @@ class ActiveInferenceAgent:
                 new_mu = torch.where(bad[:, None], torch.full_like(new_mu, math.nan), new_mu)
                 new_a = torch.where(bad[:, None], torch.zeros_like(new_a), new_a)
             self._store(rows, new_mu, new_a, sigma, adapted, bad)
+            if self.goal_mu is not None:
+                self._arrive(rows, new_mu)
             if (self.action_blur_when_still and e_rho is not None) or self.reperceive_when_still:
                 self._count_still(rows, gate_command(new_a, p.dt, p.min_command),
                                   mean_squared(sharp) if self.action_blur_when_still and e_rho is not None else None)
@@ -363,6 +396,21 @@ class ActiveInferenceAgent:
         action = gate_command(self.a, p.dt, p.min_command)
         return AgentStep(mu=self.mu.clone(), action=action, visual_error=visual_error, goal_error=goal_error,
                          failed=self.failed.clone())
+
+    @property
+    def far_from_goal(self) -> torch.Tensor | None:
+        """(B,) bool: the trials still driving to reset's goal_mu in joint space; None without it."""
+        return None if self._far is None else self._far.clone()
+
+    def _arrive(self, rows, mu: torch.Tensor) -> None:
+        """Trials whose belief mu (b, n) is now within goal_mu_tol of goal_mu act on the goal image
+        from the next step on, their trust window restarting (it held the joint-space drive's steps)."""
+        ids = torch.arange(self._far.shape[0], device=mu.device) if rows is None else rows
+        arrived = ids[self._far[ids] & ((mu - self.goal_mu[ids]).abs().amax(dim=1) <= self.goal_mu_tol)]
+        if arrived.numel():
+            self._far = self._far.clone()
+            self._far[arrived] = False
+            self._window_error[arrived] = math.nan
 
     def _hold_at_limits(self, mu, drive, jac, grad, ridge) -> torch.Tensor:
         """The action's Newton displacement (b, n) with the joints that it would push past a limit
@@ -453,8 +501,8 @@ class ActiveInferenceAgent:
         if self.mu is None:
             raise RuntimeError("Expected reset(mu0) before keep(); got keep() on an agent that was never reset")
         rows = torch.as_tensor(rows, dtype=torch.long, device=self.mu.device)
-        for name in ("mu", "a", "goal", "sigma_v", "adapted", "failed", "_jac", "_jac_at", "_ridge", "_window_error",
-                     "_window_fall", "_blurred", "_still"):
+        for name in ("mu", "a", "goal", "goal_mu", "_far", "sigma_v", "adapted", "failed", "_jac", "_jac_at", "_ridge",
+                     "_window_error", "_window_fall", "_blurred", "_still"):
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, value[rows])
@@ -514,7 +562,7 @@ def _batch_array(value, batch: int, width: int, name: str) -> np.ndarray:
 
 
 def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *,
-                    mu0: torch.Tensor | None = None) -> ClosedLoopLog:
+                    mu0: torch.Tensor | None = None, goal_mu: torch.Tensor | None = None) -> ClosedLoopLog:
     """Drive one world or a list of B worlds with `agent` for `steps` steps of agent.params.dt.
 
     worlds: objects with reset(q) -> obs (1, H, W), step(velocity, dt) -> obs and joint_angles
@@ -523,6 +571,7 @@ def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *
         each world's observation there, as in the paper), (B, 1, H, W) / (1, H, W) goal images, or None.
     mu0: (B, n) initial belief (tensor; sets device and dtype); None: q0 (the paper), on the
         model's device in the default dtype.
+    goal_mu: (B, n) rad, the agent's estimate of the goal's angles (ActiveInferenceAgent.reset).
     """
     worlds = list(worlds) if isinstance(worlds, (list, tuple)) else [worlds]
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
@@ -542,7 +591,7 @@ def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *
     if mu0 is None:
         device = getattr(agent.model, "device", torch.device("cpu"))
         mu0 = torch.as_tensor(q0, dtype=torch.get_default_dtype(), device=device)
-    agent.reset(mu0, None if goal_images is None else torch.as_tensor(goal_images))
+    agent.reset(mu0, None if goal_images is None else torch.as_tensor(goal_images), goal_mu=goal_mu)
     dt = agent.params.dt
 
     qs, mus = [np.stack([w.joint_angles for w in worlds])], [agent.mu.detach().cpu().numpy()]

@@ -214,7 +214,7 @@ def test_coarse_blur_defaults_to_the_shaded_silhouette_and_parses_from_the_comma
         config_from_args(args)
 
 
-def test_multi_start_is_validated_and_parses_from_the_command_line():
+def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command_line():
     from pixelai.benchmark.run import candidate_seed
     from pixelai.cli import build_parser
     from pixelai.benchmark.cli import config_from_args
@@ -228,10 +228,18 @@ def test_multi_start_is_validated_and_parses_from_the_command_line():
             BenchmarkConfig(perception_candidates=bad)
     with pytest.raises(ValueError, match="perception_start_separation >= 0"):
         BenchmarkConfig(perception_start_separation=float("nan"))
+    with pytest.raises(ValueError, match="action_goal_inference an int >= 0"):
+        BenchmarkConfig(action_goal_inference=-1)
+    with pytest.raises(ValueError, match="action_goal_inference only with method 'newton' and action_error 'goal'"):
+        BenchmarkConfig(action_goal_inference=4, action_error="prediction")
+    with pytest.raises(ValueError, match="action_goal_tol >= 0"):
+        BenchmarkConfig(action_goal_tol=-0.1)
     args = build_parser().parse_args(["benchmark", "--perception-starts", "4", "--perception-candidates", "300",
-                                      "--perception-start-separation", "0.1"])
+                                      "--perception-start-separation", "0.1", "--action-goal-inference", "3",
+                                      "--action-goal-tol", "0.1"])
     cfg = config_from_args(args)
     assert (cfg.perception_starts, cfg.perception_candidates, cfg.perception_start_separation) == (4, 300, 0.1)
+    assert (cfg.action_goal_inference, cfg.action_goal_tol) == (3, 0.1)
     assert candidate_seed(cfg) == candidate_seed(BenchmarkConfig())  # from the trial seed alone
     assert candidate_seed(BenchmarkConfig(trials=TrialConfig(seed=1))) != candidate_seed(cfg)
 
@@ -286,7 +294,7 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_blur_above",
                 "action_limit_tol", "efference_copy", "action_reperceive", "noise_streams", "action_patience",
                 "action_stall_window", "action_stall_tol", "perception_blur", "perception_starts",
-                "perception_candidates", "perception_start_separation"):
+                "perception_candidates", "perception_start_separation", "action_goal_inference", "action_goal_tol"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values

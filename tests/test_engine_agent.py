@@ -689,3 +689,42 @@ def test_reperceive_when_still_keeps_the_belief_whose_re_estimate_diverges(monke
 def test_reperceive_when_still_is_validated(kw):
     with pytest.raises(ValueError, match="reperceive"):
         ActiveInferenceAgent(LinearModel(), PARAMS, **kw)
+
+
+def test_a_goal_belief_leads_the_arm_out_of_a_local_minimum_of_the_goal_images_error():
+    """WavyModel's image error has local minima 2 pi / 5 rad apart in mu_0: from the next basin the
+    goal image's error alone holds the arm there; with goal_mu (here the goal, 0.02 rad off, as a
+    perception of the goal image would give it) the arm first drives there in joint space, then
+    the image's error brings it onto the goal itself."""
+    from .toy_models import WavyModel
+
+    params = InferenceParams(sigma_v=0.012, beta=2.0, k=1e-3, dt=0.065, action_damping=4.6)  # the benchmark's
+    goal, q0 = np.array([0.3, 0.1]), np.array([0.3 + 2 * np.pi / 5, 0.1])
+
+    def run(goal_mu=None):
+        agent = ActiveInferenceAgent(WavyModel(), params, method="newton", action_error="goal", goal_mu_tol=0.05,
+                                     efference_copy=True)
+        log = run_closed_loop(agent, [IntegratorWorld(WavyModel())], q0, goal, 500, mu0=torch.as_tensor(q0[None]),
+                              goal_mu=None if goal_mu is None else torch.as_tensor(goal_mu[None]))
+        return agent, log
+
+    _, alone = run()
+    assert np.abs(alone.q[-1, 0] - goal).max() > 1.0  # stuck a basin away
+    agent, led = run(goal + [0.02, -0.02])
+    np.testing.assert_allclose(led.q[-1, 0], goal, atol=1e-3)  # the image, not goal_mu, decides the end
+    assert not bool(agent.far_from_goal.any())
+    with pytest.raises(ValueError, match="goal_mu only with a goal image"):
+        agent.reset(torch.as_tensor(q0[None]), goal=None, goal_mu=torch.as_tensor(goal[None]))
+    with pytest.raises(ValueError, match="goal_mu of shape"):
+        agent.reset(torch.as_tensor(q0[None]), goal=wavy_goal_image(goal), goal_mu=torch.zeros(1, 3, dtype=torch.float64))
+    gradient = ActiveInferenceAgent(WavyModel(), params, action_error="goal")
+    with pytest.raises(ValueError, match="method='newton'"):
+        gradient.reset(torch.as_tensor(q0[None]), goal=wavy_goal_image(goal), goal_mu=torch.as_tensor(goal[None]))
+    with pytest.raises(ValueError, match="goal_mu_tol >= 0"):
+        ActiveInferenceAgent(WavyModel(), params, method="newton", action_error="goal", goal_mu_tol=-0.1)
+
+
+def wavy_goal_image(goal):
+    from .toy_models import WavyModel
+
+    return torch.as_tensor(IntegratorWorld(WavyModel()).reset(goal)[None])

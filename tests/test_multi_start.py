@@ -6,29 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from pixelai import ForwardModel
 from pixelai.constants import JOINT_LIMITS, JOINT_NAMES
 from pixelai.multi_start import best_start, prior_candidates, screen_starts, visual_error
-from tests.toy_models import TWO_JOINTS, LinearModel
-
-
-class WavyModel(ForwardModel):
-    """Half the pixels 0.5 + 0.3 sin(5 mu_0 + phase), the other half linear in mu_0 and mu_1, so
-    the visual error has its global minimum at the truth and local ones about 2 pi / 5 rad away in
-    mu_0, each a little higher (the linear pixels)."""
-
-    def __init__(self):
-        super().__init__()
-        self.joint_names = TWO_JOINTS
-        self.image_shape = (4, 5)
-        self.register_buffer("phase", torch.linspace(0, math.pi, 10, dtype=torch.float64))
-        gen = torch.Generator().manual_seed(0)
-        self.register_buffer("A", (torch.rand(10, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
-
-    def predict(self, mu):
-        waves = 0.5 + 0.3 * torch.sin(5 * mu[:, :1] + self.phase.to(mu.dtype))
-        linear = 0.5 + mu @ self.A.T.to(mu.dtype)
-        return torch.cat([waves, linear], dim=1).reshape(-1, 1, *self.image_shape)
+from tests.toy_models import TWO_JOINTS, LinearModel, WavyModel
 
 
 def test_prior_candidates_are_seeded_and_within_the_limits():

@@ -1,5 +1,7 @@
 """Small forward models with answers known in closed form, shared by the engine tests (float64)."""
 
+import math
+
 import torch
 
 from pixelai import ForwardModel
@@ -60,3 +62,22 @@ class SmoothModel(ForwardModel):
         self.calls += 1
         hidden = self.drop(torch.tanh(mu @ self.V.T + self.c))
         return torch.sigmoid(hidden @ self.W.T).reshape(-1, 1, *self.image_shape)
+
+
+class WavyModel(ForwardModel):
+    """Half the pixels 0.5 + 0.3 sin(5 mu_0 + phase), the other half linear in mu_0 and mu_1, so
+    the visual error has its global minimum at the truth and local ones about 2 pi / 5 rad away in
+    mu_0, each a little higher (the linear pixels)."""
+
+    def __init__(self):
+        super().__init__()
+        self.joint_names = TWO_JOINTS
+        self.image_shape = (4, 5)
+        self.register_buffer("phase", torch.linspace(0, math.pi, 10, dtype=torch.float64))
+        gen = torch.Generator().manual_seed(0)
+        self.register_buffer("A", (torch.rand(10, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.2)
+
+    def predict(self, mu):
+        waves = 0.5 + 0.3 * torch.sin(5 * mu[:, :1] + self.phase.to(mu.dtype))
+        linear = 0.5 + mu @ self.A.T.to(mu.dtype)
+        return torch.cat([waves, linear], dim=1).reshape(-1, 1, *self.image_shape)

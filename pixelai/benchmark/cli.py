@@ -89,6 +89,14 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--perception-start-separation", type=float, default=0.2, metavar="RAD",
                     help="with --perception-starts: the least distance (rad, max over the joints) of each extra "
                          "start from the test pose and from the others (default: %(default)s)")
+    ap.add_argument("--action-goal-inference", type=int, default=0, metavar="K",
+                    help="action (an extension): each trial first infers the goal's joint angles from the goal image "
+                         "by perception with K starts (multi-start when K > 1, as --perception-starts) and drives "
+                         "the arm there in joint space until its belief is within --action-goal-tol, then on the "
+                         "goal image's error; 0: off (default: %(default)s)")
+    ap.add_argument("--action-goal-tol", type=float, default=0.05, metavar="RAD",
+                    help="with --action-goal-inference: how near (rad, max over the joints) the belief comes to the "
+                         "inferred goal before the goal image's error takes over (default: %(default)s)")
     ap.add_argument("--action-patience", type=int, default=30,
                     help="stop an action trial once its arm has been still this many steps (default: %(default)s)")
     ap.add_argument("--action-stall-window", type=int, default=0,
@@ -175,6 +183,7 @@ def config_from_args(args):
                            perception_blur=blur, perception_coarse_blur=coarse,
                            perception_starts=args.perception_starts, perception_candidates=args.perception_candidates,
                            perception_start_separation=args.perception_start_separation,
+                           action_goal_inference=args.action_goal_inference, action_goal_tol=args.action_goal_tol,
                            action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,
                            noise_streams=args.noise_streams,

@@ -30,7 +30,7 @@ from ..data import git_commit
 from ..inference_params import nonnegative, nonnegative_int
 from ..multi_start import prior_candidates
 from ..registry import load_forward_model
-from .metrics import summarise_action, summarise_perception
+from .metrics import abs_error_deg, per_joint, summarise_action, summarise_perception
 from .params import benchmark_params
 from .runner import run_action, run_perception
 from .stopping import ActionStop
@@ -90,6 +90,12 @@ class BenchmarkConfig:
     same for every chunk and level) and at least perception_start_separation rad apart (max over
     the joints); it keeps the start whose final belief has the lowest visual error. 1 (default):
     the test pose alone, the paper's perception. The action's re-perception does not use it.
+    action_goal_inference: an extension for the action: with K >= 1 each action trial first infers
+    the goal's joint angles from the goal image by the model's perception (as the perception task
+    runs it, from the trial's start, K starts: multi-start when K > 1, perception_candidates and
+    perception_start_separation as for perception), and its agent drives the arm the joint
+    space's way there until its belief is within action_goal_tol rad (max over the joints), then on
+    the goal image's error (ActiveInferenceAgent's goal_mu). 0 (default): off, the image alone.
     action_patience, action_stall_window, action_stall_tol: when an action trial stops early
     (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
     its observed error to the goal not falling by action_stall_tol for that many steps.
@@ -126,6 +132,8 @@ class BenchmarkConfig:
     perception_starts: int = 1
     perception_candidates: int = 1000
     perception_start_separation: float = 0.2
+    action_goal_inference: int = 0
+    action_goal_tol: float = 0.05
     action_patience: int = 30
     action_stall_window: int = 0
     action_stall_tol: float = 0.02
@@ -206,6 +214,14 @@ class BenchmarkConfig:
                              f"{self.perception_candidates + 1}]; got {self.perception_starts!r}")
         object.__setattr__(self, "perception_start_separation",
                            nonnegative(self.perception_start_separation, "perception_start_separation", "rad"))
+        nonnegative_int(self.action_goal_inference, "action_goal_inference", "starts")
+        if self.action_goal_inference > self.perception_candidates + 1:
+            raise ValueError(f"Expected action_goal_inference at most perception_candidates + 1 = "
+                             f"{self.perception_candidates + 1}; got {self.action_goal_inference}")
+        if self.action_goal_inference and not newton_goal:
+            raise ValueError("Expected action_goal_inference only with method 'newton' and action_error 'goal'; got "
+                             f"method {self.method!r}, action_error {self.action_error!r}")
+        object.__setattr__(self, "action_goal_tol", nonnegative(self.action_goal_tol, "action_goal_tol", "rad"))
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -266,7 +282,7 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": [],
                   "perception_coarse_blur": [], "perception_starts": 1, "perception_candidates": 1000,
-                  "perception_start_separation": 0.2}
+                  "perception_start_separation": 0.2, "action_goal_inference": 0, "action_goal_tol": 0.05}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -312,14 +328,21 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     images = trials.core_images[target]
     params = benchmark_params(name, task, level, cfg.method)
     t0 = time.perf_counter()
+
+    def perceive_images(count):
+        return run_perception(model, images, starts, truth, benchmark_params(name, "perception", level, cfg.method),
+                              cfg.perception_steps, early_exit=cfg.early_exit, method=cfg.method,
+                              error_blur=cfg.perception_blur_for(name), coarse_blur=cfg.coarse_blur_for(name),
+                              starts=count, candidates=prior_candidates(cfg.perception_candidates,
+                                                                        seed=candidate_seed(cfg)) if count > 1 else None,
+                              separation=cfg.perception_start_separation, device=cfg.device)
+
+    goal_mu = None
     if task == "perception":
-        res = run_perception(model, images, starts, truth, params, cfg.perception_steps, early_exit=cfg.early_exit,
-                             method=cfg.method, error_blur=cfg.perception_blur_for(name),
-                             coarse_blur=cfg.coarse_blur_for(name), starts=cfg.perception_starts,
-                             candidates=prior_candidates(cfg.perception_candidates, seed=candidate_seed(cfg))
-                             if cfg.perception_starts > 1 else None,
-                             separation=cfg.perception_start_separation, device=cfg.device)
+        res = perceive_images(cfg.perception_starts)
     else:
+        if cfg.action_goal_inference:
+            goal_mu = perceive_images(cfg.action_goal_inference)["mu"]
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
@@ -328,7 +351,10 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                          action_limit_tol=cfg.action_limit_tol, efference_copy=cfg.efference_copy,
                          reperceive_when_still=cfg.action_reperceive, reperceive_blur=cfg.perception_blur_for(name),
                          patience=cfg.action_patience, stall_window=cfg.action_stall_window,
-                         stall_tol=cfg.action_stall_tol, noise_seed=_noise_seed(cfg, level, chunk, rows))
+                         stall_tol=cfg.action_stall_tol, noise_seed=_noise_seed(cfg, level, chunk, rows),
+                         goal_mu=goal_mu, goal_mu_tol=cfg.action_goal_tol)
+        if goal_mu is not None:
+            res["goal_mu"] = goal_mu
     res["seconds"] = time.perf_counter() - t0
     res["rows"], res["target"], res["start"], res["truth"] = rows, target, starts, truth
     res["params"] = json.dumps(asdict(params))
@@ -493,6 +519,8 @@ def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
                                     "steps_all_median": float(np.median(r["steps_all"]))}
         else:
             s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
+            if "goal_mu" in r:
+                s["goal_inference_error_deg"] = per_joint(abs_error_deg(r["goal_mu"], r["truth"]))
         s["seconds"] = float(np.sum(r["seconds"]))
         s["params"] = json.loads(str(r["params"][0]))
         summary["results"].setdefault(name, {}).setdefault(task, {})[str(level)] = s

@@ -110,12 +110,15 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                action_error: str = "prediction", action_ridge: float = 0.0, action_trust_window: int = 0,
                action_blur: float = 0.0, action_blur_when_still: int = 0, action_blur_above: float = 0.0,
                action_limit_tol: float = 0.0, efference_copy: bool = False, reperceive_when_still: int = 0,
-               reperceive_blur: float = 0.0, progress=None) -> dict:
+               reperceive_blur: float = 0.0, goal_mu: np.ndarray | None = None, goal_mu_tol: float = 0.05,
+               progress=None) -> dict:
     """Closed loop for B trials in one world (each trial's arm is set, rendered, moved in turn).
 
     goal_images (B, 1, 56, 80); q_goal, q0 (B, 4) rad; jacobian_tol, action_error, action_ridge,
     action_trust_window, action_blur, action_blur_when_still, action_blur_above, action_limit_tol,
-    efference_copy, reperceive_when_still, reperceive_blur: see ActiveInferenceAgent; patience,
+    efference_copy, reperceive_when_still, reperceive_blur, goal_mu_tol: see ActiveInferenceAgent;
+    goal_mu (B, 4) rad: the agent's estimate of the goal's angles (ActiveInferenceAgent.reset; NaN
+    rows: none for that trial, which starts at the goal image's error); patience,
     stall_window, stall_tol, min_steps: see stopping.ActionStop (with early_exit).
     noise_seed: an int restarts the world's pixel noise from it first, one stream for the
     chunk (the result then depends only on the trials and the seed, not on what the world
@@ -142,9 +145,12 @@ def run_action(model, world, goal_images: np.ndarray, q_goal: np.ndarray, q0: np
                                  action_blur=action_blur, action_blur_when_still=action_blur_when_still,
                                  action_blur_above=action_blur_above, action_limit_tol=action_limit_tol,
                                  efference_copy=efference_copy, reperceive_when_still=reperceive_when_still,
-                                 reperceive_blur=reperceive_blur)
-    agent.reset(torch.as_tensor(q0, dtype=torch.float32, device=device),
-                goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device))
+                                 reperceive_blur=reperceive_blur, goal_mu_tol=goal_mu_tol)
+    m0 = torch.as_tensor(q0, dtype=torch.float32, device=device)
+    if goal_mu is not None:
+        goal_mu = torch.as_tensor(goal_mu, dtype=torch.float32, device=device)
+        goal_mu = torch.where(torch.isfinite(goal_mu).all(dim=1, keepdim=True), goal_mu, m0)
+    agent.reset(m0, goal=torch.as_tensor(goal_images, dtype=torch.float32, device=device), goal_mu=goal_mu)
     q = np.asarray(q0, dtype=np.float64).copy()
     mu = q.copy()
     ids = np.arange(batch)
