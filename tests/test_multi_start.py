@@ -94,3 +94,25 @@ def test_multi_start_perception_leaves_a_local_minimum_that_one_start_stays_in()
         run_perception(model, images, mu0, truth, params, 300, method="newton", starts=3)
     with pytest.raises(ValueError, match="starts an int >= 1"):
         run_perception(model, images, mu0, truth, params, 300, method="newton", starts=0)
+
+
+def test_the_summary_says_when_a_run_used_several_starts_or_an_inferred_goal():
+    from pixelai.benchmark.report import markdown
+    from pixelai.benchmark.run import BenchmarkConfig
+
+    stat = {"mean": 1.0, "std": 0.5}
+    joints = {j: stat for j in JOINT_NAMES}
+    perception = {"mae_deg": joints, "trials": 500, "steps_median": 40, "seconds": 60.0,
+                  "multi_start": {"starts": 4, "kept_another_start": 0.774, "steps_all_median": 177.0}}
+    action = {"goal_error_deg": joints, "success_rate": 0.9, "trials": 500, "steps_median": 300, "seconds": 900.0,
+              "goal_inference_error_deg": {j: {"mean": 1.5, "std": 0.0} for j in JOINT_NAMES}}
+    provenance = {"commit": "0" * 40, "seed": 0, "machine": "m", "cpu_count": 2, "torch": "t",
+                  "config": BenchmarkConfig().to_json()}
+    text = markdown({"provenance": provenance, "results": {"decoder": {"perception": {"3": perception},
+                                                                       "action": {"3": action}}}})
+    assert "decoder, level 3: multi-start perception, 4 starts; 77.4% of the trials kept another start" in text
+    assert "the goal inferred from the goal image by perception first, its mean absolute error 1.500 / 1.500" in text
+    perception.pop("multi_start"), action.pop("goal_inference_error_deg")
+    plain = markdown({"provenance": provenance, "results": {"decoder": {"perception": {"3": perception},
+                                                                        "action": {"3": action}}}})
+    assert "multi-start" not in plain and "inferred" not in plain

@@ -77,6 +77,11 @@ def markdown(summary: dict) -> str:
                     lines.append(f"| {m} | {lvl} | {cells} | {s['trials']} | {s['steps_median']:.0f} | "
                                  f"{s['seconds']:.0f} |")
         lines.append("")
+        lines += [f"- {m}, level {lvl}: multi-start perception, {s['multi_start']['starts']} starts; "
+                  f"{s['multi_start']['kept_another_start']:.1%} of the trials kept another start than the test "
+                  f"pose; median steps of all the starts {s['multi_start']['steps_all_median']:.0f}"
+                  for m, lvl, s in perception if "multi_start" in s]
+        lines += [""] if any("multi_start" in s for _, _, s in perception) else []
     action = [(m, lvl, s) for m, t in res.items() for lvl, s in t.get("action", {}).items()]
     if action:
         lines += [f"## Action: final joint error to the goal (deg) and success (all joints within {SUCCESS_DEG:g} deg)", "",
@@ -87,6 +92,11 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {m} | {lvl} | {cells} | {s['success_rate']:.1%} | {s['trials']} | "
                          f"{s['steps_median']:.0f} | {s['seconds']:.0f} |")
         lines.append("")
+        inferred = [(m, lvl, s) for m, lvl, s in action if "goal_inference_error_deg" in s]
+        lines += [f"- {m}, level {lvl}: the goal inferred from the goal image by perception first, its mean "
+                  "absolute error " + " / ".join(f"{s['goal_inference_error_deg'][j]['mean']:.3f}" for j in JOINT_NAMES)
+                  + " deg" for m, lvl, s in inferred]
+        lines += [""] if inferred else []
     return "\n".join(lines)
 
 
