@@ -146,9 +146,9 @@ class ActiveInferenceAgent:
     the same clamp, gains and clip; the attractor on its belief off, so that the belief follows the
     arm, by perception and the efference copy, instead of running ahead of it) until its belief is
     within goal_mu_tol of goal_mu (max over the joints), and from then on acts on the error to the
-    goal image as before (its trust window restarting). Far from the goal the image's error says little about the way there (the arm's
-    silhouette may not overlap the goal's); goal_mu, found by a global search, does. Newton with
-    action_error "goal" only.
+    goal image as before (its trust window restarting). Far from the goal the image's error says
+    little about the way there (the arm's silhouette may not overlap the goal's); goal_mu, found by
+    a global search, does. Newton with action_error "goal" only.
     Call `reset(mu0, goal=None)`, then `step(observation)` once per camera frame.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch it is marked failed.
     """
@@ -410,7 +410,7 @@ class ActiveInferenceAgent:
         if arrived.numel():
             self._far = self._far.clone()
             self._far[arrived] = False
-            self._window_error[arrived] = math.nan
+            self._restart_window(arrived)
 
     def _hold_at_limits(self, mu, drive, jac, grad, ridge) -> torch.Tensor:
         """The action's Newton displacement (b, n) with the joints that it would push past a limit
@@ -453,7 +453,12 @@ class ActiveInferenceAgent:
             return
         switch = ids[(still >= self.action_blur_when_still) & (err >= self.action_blur_above) & ~self._blurred[ids]]
         self._blurred[switch] = True
-        self._window_error[switch] = math.nan
+        self._restart_window(switch)
+
+    def _restart_window(self, ids: torch.Tensor) -> None:
+        """The trust windows of trials `ids` start afresh at their next judgement (the window
+        would otherwise mix two kinds of action)."""
+        self._window_error[ids] = math.nan
 
     @property
     def blurred(self) -> torch.Tensor:

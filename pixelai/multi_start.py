@@ -53,15 +53,17 @@ def prior_candidates(count: int, *, seed: int, mean=NAO_GAUSSIAN_MEAN, cov=NAO_G
                      f"{MAX_DRAWS_PER_CANDIDATE * count} draws fell inside")
 
 
-def _flat_sensory(model, images: torch.Tensor | None, mu: torch.Tensor | None, blur: GaussianBlur | None,
-                  batch_size: int) -> torch.Tensor:
-    """The observations (images) or the predictions at mu in the model's sensory form, through the
-    blur, flattened to (B, P)."""
-    module, observe = sensory_form(model)
-    if images is not None:
-        out = images if observe is None else observe(images)
-        out = out if blur is None else blur(out)
-        return out.reshape(len(out), -1)
+def _observed(model, images: torch.Tensor, blur: GaussianBlur | None) -> torch.Tensor:
+    """Observations (B, 1, H, W) in the model's sensory form, through the blur, flattened to (B, P)."""
+    observe = sensory_form(model)[1]
+    out = images if observe is None else observe(images)
+    out = out if blur is None else blur(out)
+    return out.reshape(len(out), -1)
+
+
+def _predicted(model, mu: torch.Tensor, blur: GaussianBlur | None, batch_size: int) -> torch.Tensor:
+    """The predictions at mu (B, n) in the model's sensory form, through the blur, flattened to (B, P)."""
+    module = sensory_form(model)[0]
     parts = []
     with eval_mode(model), torch.no_grad():
         for start in range(0, len(mu), batch_size):
@@ -87,7 +89,7 @@ def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, ba
     safe = check_beliefs(model, torch.where(bad[:, None], torch.zeros_like(mu), mu), name="mu", clamp_to_limits=False)
     x = check_images(model, images, safe)
     blur = _blur(error_blur)
-    e = _flat_sensory(model, x, None, blur, batch_size) - _flat_sensory(model, None, safe, blur, batch_size)
+    e = _observed(model, x, blur) - _predicted(model, safe, blur, batch_size)
     return torch.where(bad, torch.full_like(e[:, 0], math.nan), e.pow(2).mean(dim=1))
 
 
@@ -110,8 +112,8 @@ def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, co
     starts = [mu0]
     if count > 1:
         blur = _blur(error_blur)
-        obs = _flat_sensory(model, x, None, blur, batch_size).double()
-        pred = _flat_sensory(model, None, candidates, blur, batch_size).double()
+        obs = _observed(model, x, blur).double()
+        pred = _predicted(model, candidates, blur, batch_size).double()
         scores = (obs.pow(2).sum(1, keepdim=True) + pred.pow(2).sum(1)[None] - 2 * obs @ pred.T)  # (B, C)
         fallback = candidates[scores.argmin(dim=1)]
 
