@@ -228,8 +228,16 @@ def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command
             BenchmarkConfig(perception_candidates=bad)
     with pytest.raises(ValueError, match="perception_start_separation >= 0"):
         BenchmarkConfig(perception_start_separation=float("nan"))
-    with pytest.raises(ValueError, match="action_goal_inference an int >= 0"):
-        BenchmarkConfig(action_goal_inference=-1)
+    for bad in (-1, (1, 4), (1, 1, -1), (1, 1, 1002)):
+        with pytest.raises(ValueError, match="action_goal_inference an int in"):
+            BenchmarkConfig(action_goal_inference=bad)
+    with pytest.raises(ValueError, match="perception_starts an int in"):
+        BenchmarkConfig(perception_starts=(1, 0, 4))
+    per_level = BenchmarkConfig(perception_starts=[1, 1, 4], action_goal_inference=(0, 1, 4))
+    assert [per_level.starts_for(lvl) for lvl in (1, 2, 3)] == [1, 1, 4]
+    assert [per_level.goal_inference_for(lvl) for lvl in (1, 2, 3)] == [0, 1, 4]
+    assert per_level.to_json()["perception_starts"] == [1, 1, 4]
+    assert BenchmarkConfig(perception_starts=4).starts_for(2) == 4
     with pytest.raises(ValueError, match="action_goal_inference only with method 'newton' and action_error 'goal'"):
         BenchmarkConfig(action_goal_inference=4, action_error="prediction")
     with pytest.raises(ValueError, match="action_goal_tol >= 0"):
@@ -240,6 +248,11 @@ def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command
     cfg = config_from_args(args)
     assert (cfg.perception_starts, cfg.perception_candidates, cfg.perception_start_separation) == (4, 300, 0.1)
     assert (cfg.action_goal_inference, cfg.action_goal_tol) == (3, 0.1)
+    per_level = config_from_args(build_parser().parse_args(["benchmark", "--perception-starts", "1,1,4",
+                                                            "--action-goal-inference", "1,1,4"]))
+    assert per_level.perception_starts == per_level.action_goal_inference == (1, 1, 4)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["benchmark", "--perception-starts", "1,x,4"])
     assert candidate_seed(cfg) == candidate_seed(BenchmarkConfig())  # from the trial seed alone
     assert candidate_seed(BenchmarkConfig(trials=TrialConfig(seed=1))) != candidate_seed(cfg)
 
@@ -426,6 +439,18 @@ def test_model_options_from_the_command_line():
         with pytest.raises(SystemExit, match="PIXELS"):
             config_from_args(ap.parse_args(["--perception-blur", *bad]))
 
+
+
+def test_starts_per_level_reach_their_levels_only(tmp_path):
+    from pixelai.benchmark import run_benchmark
+
+    cfg = BenchmarkConfig(models=("decoder",), tasks=("perception",), levels=(1, 2),
+                          trials=TrialConfig(n_cores=2, tests_per_core=1, seed=0), perception_steps=30,
+                          perception_starts=(1, 3, 1), perception_candidates=50)
+    summary = run_benchmark(tmp_path, cfg, show_progress=False)["results"]["decoder"]["perception"]
+    assert "multi_start" not in summary["1"]
+    assert summary["2"]["multi_start"]["starts"] == 3
+    assert "decoder, level 2: multi-start perception, 3 starts" in (tmp_path / "summary.md").read_text()
 
 # -- a reduced benchmark: resumable results and the regression thresholds -----------------------
 REDUCED = dict(n_cores=3, tests_per_core=2, seed=0)

@@ -78,22 +78,22 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="coarse to fine: perception first settles through a low-pass of this std (pixels), then "
                          "through --perception-blur's; one value for every model or MODEL=PIXELS pairs (0: off; "
                          "default: shaded=2, the others off)")
-    ap.add_argument("--perception-starts", type=int, default=1, metavar="K",
+    ap.add_argument("--perception-starts", type=per_level_count, default=1, metavar="K",
                     help="multi-start perception (an extension, pixelai.multi_start): each trial also starts from "
                          "K - 1 poses screened from --perception-candidates poses of the authors' Gaussian, and "
-                         "keeps the start of lowest final visual error; 1: the test pose alone, the paper "
-                         "(default: %(default)s)")
+                         "keeps the start of lowest final visual error; 1: the test pose alone, the paper; "
+                         "K1,K2,K3: one K per level, e.g. 1,1,4 (default: %(default)s)")
     ap.add_argument("--perception-candidates", type=int, default=1000, metavar="C",
                     help="with --perception-starts: the poses screened, drawn from a stream of --seed "
                          "(default: %(default)s)")
     ap.add_argument("--perception-start-separation", type=float, default=0.2, metavar="RAD",
                     help="with --perception-starts: the least distance (rad, max over the joints) of each extra "
                          "start from the test pose and from the others (default: %(default)s)")
-    ap.add_argument("--action-goal-inference", type=int, default=0, metavar="K",
+    ap.add_argument("--action-goal-inference", type=per_level_count, default=0, metavar="K",
                     help="action (an extension): each trial first infers the goal's joint angles from the goal image "
                          "by perception with K starts (multi-start when K > 1, as --perception-starts) and drives "
                          "the arm there in joint space until its belief is within --action-goal-tol, then on the "
-                         "goal image's error; 0: off (default: %(default)s)")
+                         "goal image's error; 0: off; K1,K2,K3: one K per level, e.g. 1,1,4 (default: %(default)s)")
     ap.add_argument("--action-goal-tol", type=float, default=0.05, metavar="RAD",
                     help="with --action-goal-inference: how near (rad, max over the joints) the belief comes to the "
                          "inferred goal before the goal image's error takes over (default: %(default)s)")
@@ -124,6 +124,15 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="processes the chunks run in, side by side (e.g. the number of CPU cores); the "
                          "results do not depend on it (default: %(default)s)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def per_level_count(text: str) -> int | tuple[int, ...]:
+    """An argparse type: "K" (every level) or "K1,K2,K3" (one per level) as an int or a tuple."""
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"Expected K or K1,K2,K3 (ints, one per level); got {text!r}") from None
+    return values[0] if len(values) == 1 else values
 
 
 def parse_model_options(texts, models) -> list[tuple[str, str, str]]:

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit
-from ..inference_params import nonnegative, nonnegative_int
+from ..inference_params import LEVELS, nonnegative, nonnegative_int
 from ..multi_start import prior_candidates
 from ..registry import load_forward_model
 from .metrics import abs_error_deg, per_joint, summarise_action, summarise_perception
@@ -89,13 +89,16 @@ class BenchmarkConfig:
     perception_candidates poses of the authors' Gaussian (drawn from a stream of the trial seed, the
     same for every chunk and level) and at least perception_start_separation rad apart (max over
     the joints); it keeps the start whose final belief has the lowest visual error. 1 (default):
-    the test pose alone, the paper's perception. The action's re-perception does not use it.
+    the test pose alone, the paper's perception. The action's re-perception does not use it. An
+    int for every level, or three ints, one per level (1, 2, 3): (1, 1, 4) keeps the paper's
+    perception at levels 1 and 2, where the nearest minimum is the one sought, and searches at 3.
     action_goal_inference: an extension for the action: with K >= 1 each action trial first infers
     the goal's joint angles from the goal image by the model's perception (as the perception task
     runs it, from the trial's start, K starts: multi-start when K > 1, perception_candidates and
     perception_start_separation as for perception), and its agent drives the arm the joint
     space's way there until its belief is within action_goal_tol rad (max over the joints), then on
     the goal image's error (ActiveInferenceAgent's goal_mu). 0 (default): off, the image alone.
+    As perception_starts, an int or one per level.
     action_patience, action_stall_window, action_stall_tol: when an action trial stops early
     (stopping.ActionStop): its arm still for action_patience steps, or (action_stall_window > 0)
     its observed error to the goal not falling by action_stall_tol for that many steps.
@@ -129,10 +132,10 @@ class BenchmarkConfig:
     action_reperceive: int | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     perception_coarse_blur: float | tuple[tuple[str, float], ...] | None = None
-    perception_starts: int = 1
+    perception_starts: int | tuple[int, int, int] = 1
     perception_candidates: int = 1000
     perception_start_separation: float = 0.2
-    action_goal_inference: int = 0
+    action_goal_inference: int | tuple[int, int, int] = 0
     action_goal_tol: float = 0.05
     action_patience: int = 30
     action_stall_window: int = 0
@@ -208,17 +211,11 @@ class BenchmarkConfig:
         if isinstance(self.perception_candidates, bool) or not isinstance(self.perception_candidates, int) \
                 or self.perception_candidates < 1:
             raise ValueError(f"Expected perception_candidates an int >= 1 (poses); got {self.perception_candidates!r}")
-        if isinstance(self.perception_starts, bool) or not isinstance(self.perception_starts, int) \
-                or not 1 <= self.perception_starts <= self.perception_candidates + 1:
-            raise ValueError(f"Expected perception_starts an int in [1, perception_candidates + 1 = "
-                             f"{self.perception_candidates + 1}]; got {self.perception_starts!r}")
+        self._resolve_per_level("perception_starts", 1)
         object.__setattr__(self, "perception_start_separation",
                            nonnegative(self.perception_start_separation, "perception_start_separation", "rad"))
-        nonnegative_int(self.action_goal_inference, "action_goal_inference", "starts")
-        if self.action_goal_inference > self.perception_candidates + 1:
-            raise ValueError(f"Expected action_goal_inference at most perception_candidates + 1 = "
-                             f"{self.perception_candidates + 1}; got {self.action_goal_inference}")
-        if self.action_goal_inference and not newton_goal:
+        self._resolve_per_level("action_goal_inference", 0)
+        if any(self.goal_inference_for(level) for level in LEVELS) and not newton_goal:
             raise ValueError("Expected action_goal_inference only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
         object.__setattr__(self, "action_goal_tol", nonnegative(self.action_goal_tol, "action_goal_tol", "rad"))
@@ -248,6 +245,31 @@ class BenchmarkConfig:
                 raise ValueError(f"Expected {name} >= 0 (pixels); got {blur!r}")
         values = dict(pairs)
         return tuple((m, float(values[m])) for m in self.models if values.get(m, 0) > 0)
+
+    def _resolve_per_level(self, name: str, least: int) -> None:
+        """Checks a count of starts (an int for every level or one per level) against [least,
+        perception_candidates + 1]; one per level is kept as a tuple."""
+        value, most = getattr(self, name), self.perception_candidates + 1
+        per_level = isinstance(value, (tuple, list))
+        values = tuple(value) if per_level else (value,)
+        if len(values) != (len(LEVELS) if per_level else 1) or any(isinstance(v, bool) or not isinstance(v, int)
+                                                       or not least <= v <= most for v in values):
+            raise ValueError(f"Expected {name} an int in [{least}, perception_candidates + 1 = {most}], or "
+                             f"{len(LEVELS)} such ints, one per level; got {value!r}")
+        if per_level:
+            object.__setattr__(self, name, values)
+
+    def _per_level(self, name: str, level: int) -> int:
+        value = getattr(self, name)
+        return value[LEVELS.index(level)] if isinstance(value, tuple) else value
+
+    def starts_for(self, level: int) -> int:
+        """The perception starts at one level (perception_starts)."""
+        return self._per_level("perception_starts", level)
+
+    def goal_inference_for(self, level: int) -> int:
+        """The starts of the action's goal inference at one level; 0: off (action_goal_inference)."""
+        return self._per_level("action_goal_inference", level)
 
     def perception_blur_for(self, model: str) -> float:
         """The perception blur (pixels) of one model; 0: off."""
@@ -339,10 +361,10 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
 
     goal_mu = None
     if task == "perception":
-        res = perceive_images(cfg.perception_starts)
+        res = perceive_images(cfg.starts_for(level))
     else:
-        if cfg.action_goal_inference:
-            goal_mu = perceive_images(cfg.action_goal_inference)["mu"]
+        if cfg.goal_inference_for(level):
+            goal_mu = perceive_images(cfg.goal_inference_for(level))["mu"]
         res = run_action(model, world, images, truth, starts, params, cfg.action_steps, early_exit=cfg.early_exit,
                          device=cfg.device, method=cfg.method, jacobian_tol=cfg.jacobian_tol,
                          action_error=cfg.action_error, action_ridge=cfg.action_ridge,
@@ -514,7 +536,7 @@ def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
         if task == "perception":
             s = summarise_perception(r["mu"], r["truth"], r["steps"], r["failed"])
             if "start_index" in r:
-                s["multi_start"] = {"starts": cfg.perception_starts,
+                s["multi_start"] = {"starts": cfg.starts_for(level),
                                     "kept_another_start": float(np.mean(r["start_index"] > 0)),
                                     "steps_all_median": float(np.median(r["steps_all"]))}
         else:
