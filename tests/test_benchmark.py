@@ -253,6 +253,9 @@ def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command
     assert per_level.perception_starts == per_level.action_goal_inference == (1, 1, 4)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["benchmark", "--perception-starts", "1,x,4"])
+    args = build_parser().parse_args(["benchmark", "--perception-starts", "1,4"])
+    with pytest.raises(SystemExit, match="error: Expected perception_starts an int in .* one per level; got"):
+        args.func(args)
     assert candidate_seed(cfg) == candidate_seed(BenchmarkConfig())  # from the trial seed alone
     assert candidate_seed(BenchmarkConfig(trials=TrialConfig(seed=1))) != candidate_seed(cfg)
 

@@ -202,7 +202,10 @@ def config_from_args(args):
 def run_from_args(args) -> int:
     from .run import run_benchmark
 
-    cfg = config_from_args(args)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as err:  # a setting out of range: its message, not a traceback
+        raise SystemExit(f"error: {err}") from None
     out = args.out or Path("results") / time.strftime("%Y%m%d-%H%M%S")
     if args.workers < 1:
         raise SystemExit(f"Expected --workers >= 1; got {args.workers}")
