@@ -301,6 +301,22 @@ def test_runs_recorded_before_the_start_rule_resume_with_it_off(tmp_path):
         _check_config(tmp_path, BenchmarkConfig())  # the default draws those trials again
 
 
+def test_a_resumed_run_keeps_the_commit_it_began_at(tmp_path, monkeypatch):
+    from pixelai.benchmark import run as run_module
+
+    cfg = BenchmarkConfig()
+    monkeypatch.setattr(run_module, "git_commit", lambda: "a" * 40)
+    run_module._check_config(tmp_path, cfg)
+    monkeypatch.setattr(run_module, "git_commit", lambda: "b" * 40)
+    run_module._check_config(tmp_path, cfg)
+    run_module._check_config(tmp_path, cfg)  # resumed twice at the same commit: listed once
+    prov = json.loads((tmp_path / "config.json").read_text())
+    assert prov["commit"] == "a" * 40 and prov["resumed_commits"] == ["b" * 40]
+    monkeypatch.setattr(run_module, "git_commit", lambda: "a" * 40)
+    run_module._check_config(tmp_path, cfg)
+    assert json.loads((tmp_path / "config.json").read_text())["resumed_commits"] == ["b" * 40]
+
+
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     from pixelai.benchmark.run import _check_config
 

@@ -52,3 +52,16 @@ def summarise_action(q: np.ndarray, mu: np.ndarray, goal: np.ndarray, steps: np.
             "mean_goal_error_deg": float(np.nanmean(q_err)),
             "success_rate": float(success.mean()), "steps_median": float(np.median(steps)),
             "steps_mean": float(np.mean(steps))}
+
+
+GOAL_NEAR_DEG = 5.0
+"""An inferred goal is near when every joint of it lies within this many degrees of the true goal."""
+
+
+def summarise_goal_inference(goal_mu: np.ndarray, q: np.ndarray, goal: np.ndarray, failed: np.ndarray) -> dict:
+    """How the action's inferred goal (N, 4) rad bears on its success: the trials whose estimate is
+    near (GOAL_NEAR_DEG), how many of them succeed, and how many failures had an estimate farther off."""
+    near = np.all(abs_error_deg(goal_mu, goal) <= GOAL_NEAR_DEG, axis=1)
+    success = np.all(abs_error_deg(q, goal) < SUCCESS_DEG, axis=1) & ~failed
+    return {"near_deg": GOAL_NEAR_DEG, "near": int(near.sum()), "near_succeeded": int((near & success).sum()),
+            "failures": int((~success).sum()), "failures_far_estimate": int((~success & ~near).sum())}

@@ -55,7 +55,8 @@ def _reduced(config: dict) -> str:
 def markdown(summary: dict) -> str:
     lines = ["# PixelAI benchmark", ""]
     prov = summary["provenance"]
-    lines += [f"commit `{prov['commit'][:12]}`, seed {prov['seed']}, {prov['machine']}, "
+    resumed = "".join(f", resumed at `{c[:12]}`" for c in prov.get("resumed_commits", []))
+    lines += [f"commit `{prov['commit'][:12]}`{resumed}, seed {prov['seed']}, {prov['machine']}, "
               f"{prov['cpu_count']} CPUs, torch {prov['torch']}", ""]
     reduced = _reduced(prov["config"])
     if reduced:
@@ -95,9 +96,17 @@ def markdown(summary: dict) -> str:
         inferred = [(m, lvl, s) for m, lvl, s in action if "goal_inference_error_deg" in s]
         lines += [f"- {m}, level {lvl}: the goal inferred from the goal image by perception first, its mean "
                   "absolute error " + " / ".join(f"{s['goal_inference_error_deg'][j]['mean']:.3f}" for j in JOINT_NAMES)
-                  + " deg" for m, lvl, s in inferred]
+                  + " deg" + _goal_breakdown(s.get("goal_inference")) for m, lvl, s in inferred]
         lines += [""] if inferred else []
     return "\n".join(lines)
+
+
+def _goal_breakdown(g: dict | None) -> str:
+    if g is None:  # summaries written before it existed
+        return ""
+    return (f"; {g['near']} trials had an estimate within {g['near_deg']:g} deg of the goal on every joint, "
+            f"{g['near_succeeded']} of them succeed; {g['failures_far_estimate']} of the {g['failures']} failures "
+            "had one farther off")
 
 
 def _plots(out: Path, cfg: BenchmarkConfig, trials) -> None:

@@ -30,7 +30,7 @@ from ..data import git_commit
 from ..inference_params import LEVELS, nonnegative, nonnegative_int
 from ..multi_start import prior_candidates
 from ..registry import load_forward_model
-from .metrics import abs_error_deg, per_joint, summarise_action, summarise_perception
+from .metrics import abs_error_deg, per_joint, summarise_action, summarise_goal_inference, summarise_perception
 from .params import benchmark_params
 from .runner import run_action, run_perception
 from .stopping import ActionStop
@@ -317,6 +317,14 @@ def _check_config(out: Path, cfg: BenchmarkConfig, workers: int = 1) -> None:
             raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got {old} there "
                              f"and {cfg.to_json()} now. Use another --out.")
     provenance = _provenance(cfg)
+    recorded = json.loads(path.read_text()) if path.is_file() else {}
+    if "commit" in recorded:  # a resumed run keeps the commit it began at and lists the later ones
+        resumed = recorded.get("resumed_commits", [])
+        if provenance["commit"] != recorded["commit"] and provenance["commit"] not in resumed:
+            resumed = [*resumed, provenance["commit"]]
+        provenance["commit"] = recorded["commit"]
+        if resumed:
+            provenance["resumed_commits"] = resumed
     if workers > 1:
         provenance["torch_threads"] = _worker_threads(workers)
     atomic_text(path, json.dumps({**provenance, "workers": workers}, indent=2))
@@ -543,6 +551,7 @@ def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
             s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
             if "goal_mu" in r:
                 s["goal_inference_error_deg"] = per_joint(abs_error_deg(r["goal_mu"], r["truth"]))
+                s["goal_inference"] = summarise_goal_inference(r["goal_mu"], r["q"], r["truth"], r["failed"])
         s["seconds"] = float(np.sum(r["seconds"]))
         s["params"] = json.loads(str(r["params"][0]))
         summary["results"].setdefault(name, {}).setdefault(task, {})[str(level)] = s
