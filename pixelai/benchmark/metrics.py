@@ -44,9 +44,14 @@ def summarise_perception(mu: np.ndarray, truth: np.ndarray, steps: np.ndarray, f
             "steps_median": float(np.median(steps)), "steps_mean": float(np.mean(steps))}
 
 
+def trial_success(q: np.ndarray, goal: np.ndarray, failed: np.ndarray) -> np.ndarray:
+    """(N,) bool: the arm ended with every joint within SUCCESS_DEG of the goal, the trial not failed."""
+    return np.all(abs_error_deg(q, goal) < SUCCESS_DEG, axis=1) & ~failed
+
+
 def summarise_action(q: np.ndarray, mu: np.ndarray, goal: np.ndarray, steps: np.ndarray, failed: np.ndarray) -> dict:
     q_err = abs_error_deg(q, goal)
-    success = np.all(q_err < SUCCESS_DEG, axis=1) & ~failed
+    success = trial_success(q, goal, failed)
     return {"trials": int(len(q)), "failed": int(failed.sum()), "goal_error_deg": per_joint(q_err),
             "belief_error_deg": per_joint(abs_error_deg(mu, goal)),
             "mean_goal_error_deg": float(np.nanmean(q_err)),
@@ -62,6 +67,6 @@ def summarise_goal_inference(goal_mu: np.ndarray, q: np.ndarray, goal: np.ndarra
     """How the action's inferred goal (N, 4) rad bears on its success: the trials whose estimate is
     near (GOAL_NEAR_DEG), how many of them succeed, and how many failures had an estimate farther off."""
     near = np.all(abs_error_deg(goal_mu, goal) <= GOAL_NEAR_DEG, axis=1)
-    success = np.all(abs_error_deg(q, goal) < SUCCESS_DEG, axis=1) & ~failed
+    success = trial_success(q, goal, failed)
     return {"near_deg": GOAL_NEAR_DEG, "near": int(near.sum()), "near_succeeded": int((near & success).sum()),
             "failures": int((~success).sum()), "failures_far_estimate": int((~success & ~near).sum())}
