@@ -222,6 +222,12 @@ def plot_loss_curve(history: dict, path: Path, *, target: float | None = 0.0015)
     tmp.replace(path)
 
 
+TRAIN_MEMORY_FORMAT = torch.channels_last
+"""The layout of the decoder's weights in training: CPU convolutions and their backward passes run
+faster channels-last (benchmarks/train_speed.py: 1.2-1.3x per step at width 1, 1.05-1.5x at width 2
+on this project's 2-core CPU); the function is the same up to float rounding, and the checkpoints
+load into a model of either layout."""
+
 WIDEN_NOISE = 0.01
 """With --init of a narrower checkpoint: the relative noise on the copied units' incoming weights
 (ConvDecoder.widened); on the shipped decoder it moves the output by a mean squared 1e-5, about 1 %
@@ -263,6 +269,7 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
             model = model.widened(cfg.width // model.width, noise=WIDEN_NOISE, seed=cfg.seed)
         model = model.to(device)
         model.conv_layers[8].p = cfg.dropout
+    model = model.to(memory_format=TRAIN_MEMORY_FORMAT)
     init = None if init is None else str(init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
