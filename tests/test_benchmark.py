@@ -1,5 +1,6 @@
 """The benchmark machinery (trial sets, resumable results, reports) and a reduced regression run."""
 
+import csv
 import json
 import os
 import time
@@ -251,8 +252,9 @@ def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command
     per_level = config_from_args(build_parser().parse_args(["benchmark", "--perception-starts", "1,1,4",
                                                             "--action-goal-inference", "1,1,4"]))
     assert per_level.perception_starts == per_level.action_goal_inference == (1, 1, 4)
-    with pytest.raises(SystemExit):
-        build_parser().parse_args(["benchmark", "--perception-starts", "1,x,4"])
+    for bad in ("1,x,4", "1_0", " 4", "1,,4"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["benchmark", "--perception-starts", bad])
     args = build_parser().parse_args(["benchmark", "--perception-starts", "1,4"])
     with pytest.raises(SystemExit, match="error: Expected perception_starts an int in .* one per level; got"):
         args.func(args)
@@ -301,20 +303,56 @@ def test_runs_recorded_before_the_start_rule_resume_with_it_off(tmp_path):
         _check_config(tmp_path, BenchmarkConfig())  # the default draws those trials again
 
 
-def test_a_resumed_run_keeps_the_commit_it_began_at(tmp_path, monkeypatch):
+def test_a_resumed_run_keeps_where_it_began_and_records_each_resume(tmp_path, monkeypatch):
     from pixelai.benchmark import run as run_module
 
     cfg = BenchmarkConfig()
     monkeypatch.setattr(run_module, "git_commit", lambda: "a" * 40)
-    run_module._check_config(tmp_path, cfg)
+    run_module._record_provenance(tmp_path, cfg, 2, computes=True)
+    began = json.loads((tmp_path / "config.json").read_text())
     monkeypatch.setattr(run_module, "git_commit", lambda: "b" * 40)
-    run_module._check_config(tmp_path, cfg)
-    run_module._check_config(tmp_path, cfg)  # resumed twice at the same commit: listed once
+    run_module._record_provenance(tmp_path, cfg, 1, computes=True)
+    run_module._record_provenance(tmp_path, cfg, 1, computes=True)  # resumed twice at the same commit: listed once
     prov = json.loads((tmp_path / "config.json").read_text())
     assert prov["commit"] == "a" * 40 and prov["resumed_commits"] == ["b" * 40]
+    assert prov["workers"] == began["workers"] == 2 and prov["torch_threads"] == began["torch_threads"]
+    assert [r["commit"] for r in prov["resumes"]] == ["b" * 40] * 2 and prov["resumes"][0]["workers"] == 1
+    monkeypatch.setattr(run_module, "git_commit", lambda: "c" * 40)
+    run_module._record_provenance(tmp_path, cfg, 1, computes=False)  # only the report written again
+    assert json.loads((tmp_path / "config.json").read_text()) == prov
     monkeypatch.setattr(run_module, "git_commit", lambda: "a" * 40)
-    run_module._check_config(tmp_path, cfg)
+    run_module._record_provenance(tmp_path, cfg, 1, computes=True)
     assert json.loads((tmp_path / "config.json").read_text())["resumed_commits"] == ["b" * 40]
+
+
+def test_a_refused_resume_names_the_settings_that_differ(tmp_path):
+    from pixelai.benchmark.run import _check_config, _record_provenance
+
+    _record_provenance(tmp_path, BenchmarkConfig(), 1, computes=True)
+    with pytest.raises(ValueError, match=r"same configuration to resume; got chunk: 100 there, 50 now\. Use"):
+        _check_config(tmp_path, BenchmarkConfig(chunk=50))
+
+
+def test_per_level_counts_that_agree_at_the_levels_run_are_one_int(tmp_path):
+    from pixelai.benchmark.run import _check_config, _record_provenance
+
+    assert BenchmarkConfig(perception_starts=(1, 1, 1)).perception_starts == 1
+    assert BenchmarkConfig(levels=(3,), perception_starts=(1, 1, 4)).perception_starts == 4
+    assert BenchmarkConfig(levels=(1, 2), action_goal_inference=(1, 1, 4)).action_goal_inference == 1
+    assert BenchmarkConfig(levels=(2, 3), perception_starts=(1, 1, 4)).perception_starts == (1, 1, 4)
+    _record_provenance(tmp_path, BenchmarkConfig(levels=(3,), perception_starts=4), 1, computes=True)
+    _check_config(tmp_path, BenchmarkConfig(levels=(3,), perception_starts=(1, 1, 4)))
+    recorded = json.loads((tmp_path / "config.json").read_text())  # a tuple recorded before: still resumes
+    recorded["config"]["perception_starts"] = [2, 3, 4]
+    (tmp_path / "config.json").write_text(json.dumps(recorded))
+    _check_config(tmp_path, BenchmarkConfig(levels=(3,), perception_starts=4))
+    with pytest.raises(ValueError, match=r"Expected a level in \(1, 2, 3\); got 4"):
+        BenchmarkConfig(perception_starts=(1, 1, 4)).starts_for(4)
+
+
+def test_a_goal_tolerance_of_zero_is_refused():
+    with pytest.raises(ValueError, match="Expected action_goal_tol > 0"):
+        BenchmarkConfig(action_goal_inference=1, action_goal_tol=0.0)
 
 
 def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
@@ -492,6 +530,11 @@ def test_results_directory_is_complete(reduced_run):
         assert (out / name).is_file(), name
     rows = (out / "trials.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2 * 2 * 6  # models x tasks x levels x trials
+    table = list(csv.DictReader(rows))
+    for name in cfg.models:
+        for level in cfg.levels:  # the CSV's success column is the summary's success
+            flags = [int(r["success"]) for r in table if (r["model"], r["task"], r["level"]) == (name, "action", str(level))]
+            assert np.mean(flags) == summary["results"][name]["action"][str(level)]["success_rate"]
     prov = json.loads((out / "config.json").read_text())
     assert prov["seed"] == 0 and "commit" in prov and "machine" in prov
     text = (out / "summary.md").read_text()

@@ -106,14 +106,15 @@ def test_the_summary_says_when_a_run_used_several_starts_or_an_inferred_goal():
                   "multi_start": {"starts": 4, "kept_another_start": 0.774, "steps_all_median": 177.0}}
     action = {"goal_error_deg": joints, "success_rate": 0.9, "trials": 500, "steps_median": 300, "seconds": 900.0,
               "goal_inference_error_deg": {j: {"mean": 1.5, "std": 0.0} for j in JOINT_NAMES},
-              "goal_inference": {"near_deg": 5.0, "near": 434, "near_succeeded": 425, "failures": 43,
+              "goal_inference": {"starts": 4, "near_deg": 5.0, "near": 434, "near_succeeded": 425, "failures": 43,
                                  "failures_far_estimate": 34}}
     provenance = {"commit": "0" * 40, "seed": 0, "machine": "m", "cpu_count": 2, "torch": "t",
                   "config": BenchmarkConfig().to_json()}
     text = markdown({"provenance": provenance, "results": {"decoder": {"perception": {"3": perception},
                                                                        "action": {"3": action}}}})
     assert "decoder, level 3: multi-start perception, 4 starts; 77.4% of the trials kept another start" in text
-    assert "the goal inferred from the goal image by perception first, its mean absolute error 1.500 / 1.500" in text
+    assert ("the goal inferred from the goal image by perception first (4 starts), its mean absolute error 1.500 / "
+            "1.500") in text
     assert ("434 trials had an estimate within 5 deg of the goal on every joint, 425 of them succeed; 34 of the "
             "43 failures had one farther off") in text
     perception.pop("multi_start"), action.pop("goal_inference_error_deg")
@@ -132,3 +133,5 @@ def test_goal_inference_breakdown_counts_near_estimates_and_their_successes():
     assert g == {"near_deg": 5.0, "near": 2, "near_succeeded": 1, "failures": 2, "failures_far_estimate": 1}
     failed = np.array([True, False, False, False])  # a failed trial never counts as a success
     assert summarise_goal_inference(goal + off, q, goal, failed)["near_succeeded"] == 0
+    assert summarise_goal_inference(goal + off, q, goal, failed.astype(int)) == \
+        summarise_goal_inference(goal + off, q, goal, failed)  # 0/1 flags as read from a CSV

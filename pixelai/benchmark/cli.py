@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 
@@ -128,10 +129,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def per_level_count(text: str) -> int | tuple[int, ...]:
     """An argparse type: "K" (every level) or "K1,K2,K3" (one per level) as an int or a tuple."""
-    try:
-        values = tuple(int(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"Expected K or K1,K2,K3 (ints, one per level); got {text!r}") from None
+    if not re.fullmatch(r"-?\d+(,-?\d+)*", text):
+        raise argparse.ArgumentTypeError(f"Expected K or K1,K2,K3 (ints, one per level); got {text!r}")
+    values = tuple(int(part) for part in text.split(","))
     return values[0] if len(values) == 1 else values
 
 

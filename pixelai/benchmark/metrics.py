@@ -46,7 +46,7 @@ def summarise_perception(mu: np.ndarray, truth: np.ndarray, steps: np.ndarray, f
 
 def trial_success(q: np.ndarray, goal: np.ndarray, failed: np.ndarray) -> np.ndarray:
     """(N,) bool: the arm ended with every joint within SUCCESS_DEG of the goal, the trial not failed."""
-    return np.all(abs_error_deg(q, goal) < SUCCESS_DEG, axis=1) & ~failed
+    return np.all(abs_error_deg(q, goal) < SUCCESS_DEG, axis=1) & ~np.asarray(failed, dtype=bool)
 
 
 def summarise_action(q: np.ndarray, mu: np.ndarray, goal: np.ndarray, steps: np.ndarray, failed: np.ndarray) -> dict:

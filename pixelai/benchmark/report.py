@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..constants import JOINT_NAMES
-from .metrics import PAPER_TABLE2, SUCCESS_DEG, abs_error_deg, curve_stats
+from .metrics import PAPER_TABLE2, SUCCESS_DEG, abs_error_deg, curve_stats, trial_success
 from ..atomic_io import atomic_text
 from .run import BenchmarkConfig, iter_results, load_results, summarise
 from .trials import TrialConfig
@@ -29,12 +29,12 @@ def _csv(out: Path, cfg: BenchmarkConfig) -> None:
         final = r["mu"] if task == "perception" else r["q"]
         err = abs_error_deg(final, r["truth"])
         q = r.get("q", np.full_like(r["mu"], np.nan))
+        success = trial_success(final, r["truth"], r["failed"]) if task == "action" else None
         for i in range(len(r["rows"])):
-            success = "" if task == "perception" else int(bool(np.all(err[i] < SUCCESS_DEG)) and not r["failed"][i])
             w.writerow([name, task, level, int(r["rows"][i]), int(r["target"][i]),
                         *np.round(r["start"][i], 6), *np.round(r["truth"][i], 6), *np.round(r["mu"][i], 6),
                         *np.round(q[i], 6), *np.round(err[i], 4), int(r["steps"][i]), int(r["failed"][i]),
-                        success])
+                        "" if success is None else int(success[i])])
     atomic_text(out / "trials.csv", buf.getvalue())
 
 
@@ -94,11 +94,18 @@ def markdown(summary: dict) -> str:
                          f"{s['steps_median']:.0f} | {s['seconds']:.0f} |")
         lines.append("")
         inferred = [(m, lvl, s) for m, lvl, s in action if "goal_inference_error_deg" in s]
-        lines += [f"- {m}, level {lvl}: the goal inferred from the goal image by perception first, its mean "
+        lines += [f"- {m}, level {lvl}: the goal inferred from the goal image by perception first"
+                  + _goal_starts(s.get("goal_inference")) + ", its mean "
                   "absolute error " + " / ".join(f"{s['goal_inference_error_deg'][j]['mean']:.3f}" for j in JOINT_NAMES)
                   + " deg" + _goal_breakdown(s.get("goal_inference")) for m, lvl, s in inferred]
         lines += [""] if inferred else []
     return "\n".join(lines)
+
+
+def _goal_starts(g: dict | None) -> str:
+    if g is None or "starts" not in g:  # summaries written before they recorded it
+        return ""
+    return f" ({g['starts']} start{'s' if g['starts'] > 1 else ''})"
 
 
 def _goal_breakdown(g: dict | None) -> str:

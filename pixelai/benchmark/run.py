@@ -92,6 +92,8 @@ class BenchmarkConfig:
     the test pose alone, the paper's perception. The action's re-perception does not use it. An
     int for every level, or three ints, one per level (1, 2, 3): (1, 1, 4) keeps the paper's
     perception at levels 1 and 2, where the nearest minimum is the one sought, and searches at 3.
+    Three ints that agree at the levels run are kept as that one int (with levels (3,), (1, 1, 4)
+    is 4), so equal settings record and resume alike.
     action_goal_inference: an extension for the action: with K >= 1 each action trial first infers
     the goal's joint angles from the goal image by the model's perception (as the perception task
     runs it, from the trial's start, K starts: multi-start when K > 1, perception_candidates and
@@ -219,6 +221,9 @@ class BenchmarkConfig:
             raise ValueError("Expected action_goal_inference only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
         object.__setattr__(self, "action_goal_tol", nonnegative(self.action_goal_tol, "action_goal_tol", "rad"))
+        if self.action_goal_tol == 0:
+            raise ValueError("Expected action_goal_tol > 0 (rad: a belief within it of the inferred goal turns to the "
+                             "goal image; at 0 no noisy belief ever would); got 0.0")
         if self.perception_steps < 1 or self.action_steps < 1 or self.chunk < 1:
             raise ValueError("Expected perception_steps, action_steps and chunk >= 1; got "
                              f"{self.perception_steps}, {self.action_steps}, {self.chunk}")
@@ -248,7 +253,7 @@ class BenchmarkConfig:
 
     def _resolve_per_level(self, name: str, least: int) -> None:
         """Checks a count of starts (an int for every level or one per level) against [least,
-        perception_candidates + 1]; one per level is kept as a tuple."""
+        perception_candidates + 1]; one per level is kept as a tuple unless it agrees at the levels run."""
         value, most = getattr(self, name), self.perception_candidates + 1
         per_level = isinstance(value, (tuple, list))
         values = tuple(value) if per_level else (value,)
@@ -257,9 +262,11 @@ class BenchmarkConfig:
             raise ValueError(f"Expected {name} an int in [{least}, perception_candidates + 1 = {most}], or "
                              f"{len(LEVELS)} such ints, one per level; got {value!r}")
         if per_level:
-            object.__setattr__(self, name, values)
+            object.__setattr__(self, name, _canonical_per_level(values, self.levels))
 
     def _per_level(self, name: str, level: int) -> int:
+        if level not in LEVELS:
+            raise ValueError(f"Expected a level in {LEVELS}; got {level!r}")
         value = getattr(self, name)
         return value[LEVELS.index(level)] if isinstance(value, tuple) else value
 
@@ -288,6 +295,15 @@ class BenchmarkConfig:
         return json.loads(json.dumps(asdict(self)))
 
 
+def _canonical_per_level(value, levels) -> int | tuple[int, ...]:
+    """A per-level count (an int, or one per level in LEVELS' order) as one int where its values
+    at `levels` agree, else as the tuple."""
+    if not isinstance(value, (tuple, list)):
+        return value
+    used = {value[LEVELS.index(level)] for level in levels}
+    return used.pop() if len(used) == 1 else tuple(value)
+
+
 def _atomic_npz(path: Path, **arrays) -> None:
     with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
@@ -308,26 +324,48 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
-def _check_config(out: Path, cfg: BenchmarkConfig, workers: int = 1) -> None:
+PER_LEVEL_SETTINGS = ("perception_starts", "action_goal_inference")
+
+
+def _check_config(out: Path, cfg: BenchmarkConfig) -> None:
+    """Refuses to resume into `out` a run recorded there with another configuration, naming the
+    settings that differ."""
     path = out / "config.json"
-    if path.is_file():
-        old = {**ADDED_SETTINGS, **json.loads(path.read_text())["config"]}
-        old["trials"] = {**ADDED_TRIAL_SETTINGS, **old["trials"]}
-        if old != cfg.to_json():
-            raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got {old} there "
-                             f"and {cfg.to_json()} now. Use another --out.")
-    provenance = _provenance(cfg)
-    recorded = json.loads(path.read_text()) if path.is_file() else {}
-    if "commit" in recorded:  # a resumed run keeps the commit it began at and lists the later ones
-        resumed = recorded.get("resumed_commits", [])
-        if provenance["commit"] != recorded["commit"] and provenance["commit"] not in resumed:
-            resumed = [*resumed, provenance["commit"]]
-        provenance["commit"] = recorded["commit"]
-        if resumed:
-            provenance["resumed_commits"] = resumed
+    if not path.is_file():
+        return
+    old = {**ADDED_SETTINGS, **json.loads(path.read_text())["config"]}
+    old["trials"] = {**ADDED_TRIAL_SETTINGS, **old["trials"]}
+    for name in PER_LEVEL_SETTINGS:  # recorded before equal per-level values were kept as one int
+        old[name] = _canonical_per_level(old[name], old["levels"])
+    old = json.loads(json.dumps(old))
+    new = cfg.to_json()
+    if old != new:
+        keys = sorted(set(old) | set(new))
+        differ = [f"{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in keys if old.get(k) != new.get(k)]
+        raise ValueError(f"Expected {out} to hold a run of the same configuration to resume; got "
+                         + "; ".join(differ) + ". Use another --out.")
+
+
+def _record_provenance(out: Path, cfg: BenchmarkConfig, workers: int, computes: bool) -> None:
+    """config.json: the configuration and where the run began (commit, machine, torch, workers).
+    A resumed run that computes chunks keeps that and adds its own record to `resumes` (its
+    commit to `resumed_commits` where it differs); one that only writes the report changes nothing."""
+    path = out / "config.json"
+    provenance = {**_provenance(cfg), "workers": workers}
     if workers > 1:
         provenance["torch_threads"] = _worker_threads(workers)
-    atomic_text(path, json.dumps({**provenance, "workers": workers}, indent=2))
+    if path.is_file():
+        if not computes:
+            return
+        recorded = json.loads(path.read_text())
+        resume = {k: provenance[k] for k in ("commit", "machine", "torch", "torch_threads", "cuda", "workers")}
+        resumed = recorded.get("resumed_commits", [])
+        if resume["commit"] != recorded["commit"] and resume["commit"] not in resumed:
+            resumed = [*resumed, resume["commit"]]
+        provenance = {**recorded, "config": provenance["config"], "resumes": [*recorded.get("resumes", []), resume]}
+        if resumed:
+            provenance["resumed_commits"] = resumed
+    atomic_text(path, json.dumps(provenance, indent=2))
 
 
 def _worker_threads(workers: int) -> int:
@@ -459,13 +497,14 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
         raise ValueError(f"Expected workers an int >= 1; got {workers!r}")
     out = Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _check_config(out, cfg, workers)
+    _check_config(out, cfg)
     trials = load_or_build(out / "trials.npz", cfg.trials)
     n = trials.cores.shape[0] * trials.starts[1].shape[1]
     chunks = [np.arange(i, min(i + cfg.chunk, n)) for i in range(0, n, cfg.chunk)]
     runs = [(name, task, level) for name in cfg.models for task in cfg.tasks for level in cfg.levels]
     jobs = [(*run, i, rows) for run in runs for i, rows in enumerate(chunks)
             if not _chunk_path(out, *run, i).is_file()]
+    _record_provenance(out, cfg, workers, computes=bool(jobs))
     left = {run: sum(len(job[4]) for job in jobs if job[:3] == run) for run in runs}
     bars = {run: tqdm(total=n, initial=n - left[run], disable=not show_progress, position=k, unit="trial",
                       desc=f"{run[0]} {run[1]} level {run[2]}") for k, run in enumerate(runs)}
@@ -551,7 +590,8 @@ def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
             s = summarise_action(r["q"], r["mu"], r["truth"], r["steps"], r["failed"])
             if "goal_mu" in r:
                 s["goal_inference_error_deg"] = per_joint(abs_error_deg(r["goal_mu"], r["truth"]))
-                s["goal_inference"] = summarise_goal_inference(r["goal_mu"], r["q"], r["truth"], r["failed"])
+                s["goal_inference"] = {"starts": cfg.goal_inference_for(level),
+                                       **summarise_goal_inference(r["goal_mu"], r["q"], r["truth"], r["failed"])}
         s["seconds"] = float(np.sum(r["seconds"]))
         s["params"] = json.loads(str(r["params"][0]))
         summary["results"].setdefault(name, {}).setdefault(task, {})[str(level)] = s
