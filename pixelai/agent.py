@@ -210,6 +210,9 @@ class ActiveInferenceAgent:
         self.reperceive_when_still = reperceive_when_still
         self.reperceive_blur = nonnegative(reperceive_blur, "reperceive_blur", "pixels")
         self.goal_mu_tol = nonnegative(goal_mu_tol, "goal_mu_tol", "rad")
+        if self.goal_mu_tol == 0:
+            raise ValueError("Expected goal_mu_tol > 0 (rad: a belief within it of goal_mu turns to the goal image; "
+                             "at 0 no noisy belief ever would); got 0.0")
         self.action_blur = float(action_blur)
         self._blur = GaussianBlur(action_blur) if action_blur else None
         self.action_trust_window = action_trust_window

@@ -722,6 +722,8 @@ def test_a_goal_belief_leads_the_arm_out_of_a_local_minimum_of_the_goal_images_e
         gradient.reset(torch.as_tensor(q0[None]), goal=wavy_goal_image(goal), goal_mu=torch.as_tensor(goal[None]))
     with pytest.raises(ValueError, match="goal_mu_tol >= 0"):
         ActiveInferenceAgent(WavyModel(), params, method="newton", action_error="goal", goal_mu_tol=-0.1)
+    with pytest.raises(ValueError, match="Expected goal_mu_tol > 0"):
+        ActiveInferenceAgent(WavyModel(), params, method="newton", action_error="goal", goal_mu_tol=0.0)
 
 
 def wavy_goal_image(goal):
