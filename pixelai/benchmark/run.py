@@ -360,9 +360,10 @@ def _record_provenance(out: Path, cfg: BenchmarkConfig, workers: int, computes: 
         recorded = json.loads(path.read_text())
         resume = {k: provenance[k] for k in ("commit", "machine", "torch", "torch_threads", "cuda", "workers")}
         resumed = recorded.get("resumed_commits", [])
-        if resume["commit"] != recorded["commit"] and resume["commit"] not in resumed:
+        if resume["commit"] != recorded.get("commit", resume["commit"]) and resume["commit"] not in resumed:
             resumed = [*resumed, resume["commit"]]
-        provenance = {**recorded, "config": provenance["config"], "resumes": [*recorded.get("resumes", []), resume]}
+        provenance = {**provenance, **recorded, "config": provenance["config"],
+                      "resumes": [*recorded.get("resumes", []), resume]}  # what it recorded where it began wins
         if resumed:
             provenance["resumed_commits"] = resumed
     atomic_text(path, json.dumps(provenance, indent=2))
