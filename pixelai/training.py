@@ -224,7 +224,7 @@ def plot_loss_curve(history: dict, path: Path, *, target: float | None = 0.0015)
 
 TRAIN_MEMORY_FORMAT = torch.channels_last
 """The layout of the decoder's weights in training: CPU convolutions and their backward passes run
-faster channels-last (benchmarks/train_speed.py: 1.2-1.3x per step at width 1, 1.05-1.5x at width 2
+faster channels-last (benchmarks/train_speed.py: 1.2-1.3x per step at width 1, 1.0-1.5x at width 2
 on this project's 2-core CPU); the function is the same up to float rounding, and the checkpoints
 load into a model of either layout."""
 
