@@ -23,8 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit
 from ..inference_params import LEVELS, nonnegative, nonnegative_int
@@ -32,6 +30,7 @@ from ..multi_start import prior_candidates
 from ..registry import load_forward_model
 from .metrics import abs_error_deg, per_joint, summarise_action, summarise_goal_inference, summarise_perception
 from .params import benchmark_params
+from .progress import RunBars
 from .runner import run_action, run_perception
 from .stopping import ActionStop
 from .trials import ADDED_TRIAL_SETTINGS, TrialConfig, load_or_build
@@ -507,21 +506,21 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
             if not _chunk_path(out, *run, i).is_file()]
     _record_provenance(out, cfg, workers, computes=bool(jobs))
     left = {run: sum(len(job[4]) for job in jobs if job[:3] == run) for run in runs}
-    bars = {run: tqdm(total=n, initial=n - left[run], disable=not show_progress, position=k, unit="trial",
-                      desc=f"{run[0]} {run[1]} level {run[2]}") for k, run in enumerate(runs)}
+    if workers > 1:
+        jobs = _longest_first(jobs)
+    bars = RunBars(runs, [job[:3] for job in jobs], n, left, slots=workers, show=show_progress)
     try:
         if workers == 1:
             runner = _ChunkRunner(out, cfg, trials=trials)
             try:
                 for job in jobs:
-                    bars[job[:3]].update(runner(*job))
+                    bars.finished(job[:3], runner(*job))
             finally:
                 runner.close()
         else:
-            _run_in_workers(out, cfg, _longest_first(jobs), bars, workers)
+            _run_in_workers(out, cfg, jobs, bars, workers)
     finally:
-        for bar in bars.values():
-            bar.close()
+        bars.close()
     from .report import write_report
 
     return write_report(out, cfg, trials)
@@ -534,7 +533,7 @@ def _longest_first(jobs: list) -> list:
     return sorted(jobs, key=lambda job: (job[1] == "action", job[2]), reverse=True)
 
 
-def _run_in_workers(out: Path, cfg: BenchmarkConfig, jobs: list, bars: dict, workers: int) -> None:
+def _run_in_workers(out: Path, cfg: BenchmarkConfig, jobs: list, bars: RunBars, workers: int) -> None:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -543,8 +542,7 @@ def _run_in_workers(out: Path, cfg: BenchmarkConfig, jobs: list, bars: dict, wor
         futures = [pool.submit(_worker_run, job) for job in jobs]
         try:
             for future in as_completed(futures):
-                run, done = future.result()
-                bars[run].update(done)
+                bars.finished(*future.result())
         except BaseException:
             for future in futures:
                 future.cancel()
