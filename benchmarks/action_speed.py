@@ -90,7 +90,6 @@ def main(argv=None):
     for name, (res, seconds) in runs.items():
         report[name] = {**summary(res["q"], res["steps"], seconds), "speedup_vs_reference": t_ref / seconds}
     print(json.dumps(report, indent=2))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_text(args.out, json.dumps(report, indent=2))
 
 

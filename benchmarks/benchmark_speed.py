@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from pixelai import load_forward_model, perceive
+from pixelai.atomic_io import atomic_text
 from pixelai.benchmark.params import benchmark_params
 from pixelai.benchmark.trials import TrialConfig, build_trial_set
 from pixelai.data import git_commit
@@ -74,8 +75,7 @@ def main(argv=None):
         "newton": abs(report["newton_batched_early_exit"]["mae_deg"] - report["newton_batched_all_steps"]["mae_deg"]),
     }
     print(json.dumps(report, indent=2))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    atomic_text(args.out, json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

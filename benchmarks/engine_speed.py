@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from pixelai import ActiveInferenceAgent, InferenceParams, load_forward_model, perceive
+from pixelai.atomic_io import atomic_text
 from pixelai.constants import JOINT_NAMES, NAO_GAUSSIAN_MEAN
 from pixelai.perception import joint_bounds
 
@@ -123,8 +124,7 @@ def main(argv=None) -> dict:
                 r = row[task]
                 print(f"{dev:5s} batch {batch:4d} {task:10s}: engine {r['engine_steps_per_s']:9.2f} steps/s, "
                       f"bare model {r['bare_steps_per_s']:9.2f} steps/s, overhead {100 * r['overhead']:+.1f} %")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
+    atomic_text(args.out, json.dumps(results, indent=2))
     print(f"wrote {args.out}")
     return results
 

@@ -69,7 +69,6 @@ def main(argv=None) -> dict:
         print(f"batch {b:4d}: own jacobian {med['own jacobian']:8.1f} ms, forward AD {med['forward AD']:8.1f} ms "
               f"({med['forward AD'] / med['own jacobian']:.2f}x), max difference {diff:.2e} "
               f"({over} of {gap.numel()} entries over 1e-3)")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_text(args.out, json.dumps(report, indent=2))
     print(f"wrote {args.out}")
     return report

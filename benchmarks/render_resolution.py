@@ -20,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN  # noqa: E402
 from renderers.nao_world import SUPPORTED_RESOLUTIONS, NaoWorld  # noqa: E402
 
@@ -60,8 +61,7 @@ def main(argv=None):
         entry = report["resolutions"][key]
         entry.update(mae_vs_native=float(diff.mean()), max_diff_vs_native=float(diff.max()))
         print(f"{key:>10} {entry['ms_per_frame']:9.2f} {entry['mae_vs_native']:15.5f} {entry['max_diff_vs_native']:9.3f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    atomic_text(args.out, json.dumps(report, indent=2))
     print(f"saved {args.out}")
 
 

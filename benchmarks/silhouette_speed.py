@@ -32,6 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_MEAN  # noqa: E402
 
 
@@ -119,8 +120,7 @@ def main(argv=None) -> dict:
         if device.type == "cuda":
             report["cuda_device"] = torch.cuda.get_device_name(device)
     report["load_average_after"] = os.getloadavg()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    atomic_text(args.out, json.dumps(report, indent=2))
     print(f"load average after {report['load_average_after'][0]:.2f}; wrote {args.out}")
     return report
 

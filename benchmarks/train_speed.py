@@ -94,7 +94,6 @@ def main(argv=None) -> dict:
                                         "max_gradient_difference_relative": gap}
         print(f"width {width}: channels last {med['channels last']:7.1f} ms/step, default {med['default']:7.1f} "
               f"ms/step ({ratio:.2f}x); gradients differ by at most {gap:.1e} of the largest")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_text(args.out, json.dumps(report, indent=2))
     print(f"wrote {args.out}")
     return report

@@ -67,7 +67,7 @@ def main(argv=None) -> dict:
     import torch
 
     from pixelai import load_forward_model
-    from pixelai.atomic_io import atomic_path, atomic_text
+    from pixelai.atomic_io import atomic_figure, atomic_text
     from pixelai.benchmark.run import load_results
     from pixelai.benchmark.trials import TrialSet
     from pixelai.data import load_dataset
@@ -119,8 +119,7 @@ def main(argv=None) -> dict:
     ax.set_ylabel("core's mean perception error, level 1 (deg)")
     ax.set_title(f"decoder: error vs training coverage (r = {report['pearson_r_error_vs_distance']})")
     fig.tight_layout()
-    with atomic_path(args.out / "coverage.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+    atomic_figure(fig, args.out / "coverage.png", dpi=110)
     plt.close(fig)
     atomic_text(args.out / "summary.json", json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))

@@ -33,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pixelai.atomic_io import atomic_figure, atomic_text  # noqa: E402
 from pixelai.constants import NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN  # noqa: E402
 from pixelai.preprocessing import CROP_ROWS, RESIZED_WH  # noqa: E402
 
@@ -122,7 +123,7 @@ def example_figure(path: Path, poses, observations, masks, images, coverages, io
             ax.set_title(title, fontsize=8)
             ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -177,7 +178,7 @@ def main(argv=None) -> dict:
     result = calibrate(args) if args.calibrate else evaluate(args)
     args.out.mkdir(parents=True, exist_ok=True)
     name = "calibration.json" if args.calibrate else "summary.json"
-    (args.out / name).write_text(json.dumps(result, indent=2))
+    atomic_text(args.out / name, json.dumps(result, indent=2))
     print(f"wrote {args.out / name}")
     return result
 

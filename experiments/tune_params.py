@@ -21,10 +21,10 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from pixelai import load_forward_model
+from pixelai.atomic_io import atomic_text
 from pixelai.benchmark.metrics import summarise_action, summarise_perception
 from pixelai.benchmark.params import benchmark_params
 from pixelai.benchmark.runner import run_action, run_perception
@@ -117,8 +117,7 @@ def main(argv=None):
                      "perception_blur": perception_blur, "params": asdict(params), "summary": s, "seconds": seconds})
     if world is not None:
         world.close()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
+    atomic_text(args.out, json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
     print(f"saved {args.out}")
 
 

@@ -32,3 +32,9 @@ def atomic_text(path, text: str) -> None:
     """Write `text` to `path` atomically."""
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
+
+
+def atomic_figure(fig, path, **savefig_options) -> None:
+    """Save a matplotlib figure to `path` atomically, as a PNG (options go to `fig.savefig`)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", **savefig_options)

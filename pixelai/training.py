@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .atomic_io import atomic_text
+from .atomic_io import atomic_figure, atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_datasets
 from .fixed_point_loss import fixed_point_penalty, fixed_point_shift
@@ -216,10 +216,8 @@ def plot_loss_curve(history: dict, path: Path, *, target: float | None = 0.0015)
         right.plot(history["step"], np.mean(history["test_shift_deg"], axis=1), color="C3", ls="--")
         right.set_ylabel("test fixed-point shift, mean over joints (deg)", color="C3")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    atomic_figure(fig, path, dpi=120)
     plt.close(fig)
-    tmp.replace(path)
 
 
 TRAIN_MEMORY_FORMAT = torch.channels_last

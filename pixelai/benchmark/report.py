@@ -11,7 +11,7 @@ import numpy as np
 
 from ..constants import JOINT_NAMES
 from .metrics import PAPER_TABLE2, SUCCESS_DEG, abs_error_deg, curve_stats, trial_success
-from ..atomic_io import atomic_text
+from ..atomic_io import atomic_figure, atomic_text
 from .run import BenchmarkConfig, iter_results, load_results, summarise
 from .trials import TrialConfig
 
@@ -154,7 +154,7 @@ def _plots(out: Path, cfg: BenchmarkConfig, trials) -> None:
                 if ax.lines:
                     ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(plots / f"{task}_curves.png", dpi=100)
+        atomic_figure(fig, plots / f"{task}_curves.png", dpi=100)
         plt.close(fig)
     _examples(out, cfg, trials, plots, plt)
 
@@ -191,7 +191,7 @@ def _examples(out, cfg, trials, plots, plt) -> None:
                 ax.set_title(f"{name} L{lvl}: {title}" if col == 0 else title, fontsize=7)
             row += 1
     fig.tight_layout()
-    fig.savefig(plots / "perception_examples.png", dpi=100)
+    atomic_figure(fig, plots / "perception_examples.png", dpi=100)
     plt.close(fig)
 
 
