@@ -9,6 +9,7 @@ _LAZY = {
     "CameraSpec": "renderers.camera:CameraSpec",
     "urdf_path": "renderers.assets:urdf_path",
     "SilhouetteModel": "renderers.silhouette_model:SilhouetteModel",
+    "ShadedSilhouetteModel": "renderers.learned_shading:ShadedSilhouetteModel",
 }
 
 __all__ = sorted(_LAZY)

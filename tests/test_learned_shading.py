@@ -179,3 +179,10 @@ def test_the_shipped_model_is_registered_and_fits_the_world_better_than_the_silh
         shaded = (model(mu) - views).square().mean().item()
         flat = (model.silhouette(mu) - views).square().mean().item()
     assert shaded < 0.7 * flat, (shaded, flat)
+
+
+def test_the_package_exports_every_name_it_lists():
+    import renderers
+
+    assert renderers.ShadedSilhouetteModel is ShadedSilhouetteModel
+    assert all(getattr(renderers, name) is not None for name in renderers.__all__)
