@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit
 from ..inference_params import LEVELS, nonnegative, nonnegative_int
