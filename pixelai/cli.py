@@ -64,7 +64,8 @@ def _train(args) -> int:
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
                       dropout=args.dropout, width=args.width, fixed_point_weight=args.fixed_point_weight,
                       fixed_point_blur=args.fixed_point_blur, fixed_point_scale_deg=args.fixed_point_scale,
-                      fixed_point_batch=args.fixed_point_batch, coverage_weight_power=args.coverage_weight_power,
+                      fixed_point_batch=args.fixed_point_batch,
+                      fixed_point_steps=args.fixed_point_steps, coverage_weight_power=args.coverage_weight_power,
                       loss_blur_weight=args.loss_blur_weight, loss_blur=args.loss_blur)
     dataset = args.dataset[0] if len(args.dataset) == 1 else args.dataset
     summary = train(dataset, args.out, cfg, device=args.device, show_progress=not args.quiet,
@@ -176,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shift (deg) above which the penalty grows linearly, not quadratically (default: %(default)s)")
     t.add_argument("--fixed-point-batch", type=int, default=50,
                    help="samples of each mini-batch the penalty is computed on (default: %(default)s)")
+    t.add_argument("--fixed-point-steps", type=int, default=0,
+                   help="Levenberg-Marquardt steps from the true pose to the minimum the penalty's shift is "
+                        "taken at; 0: linearised at the true pose (default: %(default)s)")
     t.add_argument("--coverage-weight-power", type=float, default=0.0,
                    help="weight each sample's MSE by max(coverage, 0.04)^-P, coverage the share of its image "
                         "the arm covers (mean weight 1), so views showing little of the arm count more; 0: the "

@@ -10,6 +10,12 @@ from the truth. It closely predicts a decoder's per-core perception error on the
 (experiments/fixed_point_shift.py measures how closely), and where the arm is barely seen H is
 small, so a small image residual moves the minimum far while adding little to the per-pixel MSE.
 `fixed_point_penalty` lets training weigh that residual by what it does to perception.
+
+Linearised at the truth, a network can lower delta without moving the minimum itself (the image
+error past the first Newton step is not seen), so `settle` finds the minimum first: a few
+Levenberg-Marquardt steps from the truth to mu*, then delta = (mu* - q) + the same step taken at
+mu*. Its gradient in the network's parameters, with J held fixed at mu*, is the implicit-function
+gradient of mu* under the Gauss-Newton metric, d mu*/d theta = -H^-1 J^T B^2 d g(mu*)/d theta.
 """
 
 from __future__ import annotations
@@ -43,6 +49,41 @@ def fixed_point_shift(jac: torch.Tensor, residual: torch.Tensor, *, blur: float 
         smooth = GaussianBlur(blur)
         jac, residual = smooth.jacobian(jac, residual.shape[1:]), smooth(residual)
     return metric_solve(jac, residual, damping=damping)
+
+
+def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, blur: float = 0.0,
+           damping: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu* (B, n) rad, dg/dmu there (B, P, n)): where perception settles from the true poses.
+
+    `steps` Levenberg-Marquardt steps on (x - g(mu))^T B^2 (x - g(mu)) from angles (B, n) rad,
+    each sample's damping (from `damping`) divided by 3 after a step that lowers its error and
+    multiplied by 4, the step undone, after one that does not. jacobian: mu (B, n) -> (g(mu)
+    (B, P), dg/dmu (B, P, n)), e.g. ConvDecoder.jacobian in eval mode, called `steps` + 1 times
+    under no_grad; images (B, C, H, W) the views x there, P = C * H * W; blur as fixed_point_shift's.
+    """
+    if not (isinstance(steps, int) and steps >= 0):
+        raise ValueError(f"Expected steps an int >= 0; got {steps!r}")
+    smooth = GaussianBlur(blur) if blur else None
+
+    def error(g):  # (B,) the blurred squared image error
+        residual = images - g.reshape(images.shape)
+        return ((residual if smooth is None else smooth(residual)) ** 2).flatten(1).sum(dim=1)
+
+    with torch.no_grad():
+        mu = angles
+        g, jac = jacobian(mu)
+        err = error(g)
+        lam = torch.full_like(err, damping)
+        for _ in range(steps):
+            trial = mu + fixed_point_shift(jac, images - g.reshape(images.shape), blur=blur, damping=lam)
+            g_new, jac_new = jacobian(trial)
+            err_new = error(g_new)
+            better = err_new < err
+            keep = better[:, None]
+            mu, g = torch.where(keep, trial, mu), torch.where(keep, g_new, g)
+            jac, err = torch.where(keep[:, :, None], jac_new, jac), torch.where(better, err_new, err)
+            lam = torch.where(better, lam / 3, lam * 4).clamp(1e-6, 1e6)
+    return mu, jac
 
 
 def fixed_point_penalty(delta: torch.Tensor, scale: float) -> torch.Tensor:

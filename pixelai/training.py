@@ -7,7 +7,8 @@ stops once the test error has not improved for `patience` steps.
 `fixed_point_weight` > 0 (an extension) adds to the MSE a penalty on where perception would settle
 with the network (pixelai.fixed_point_loss): the shift of its fixed point from the true pose, on
 the first `fixed_point_batch` samples of each mini-batch, with the Jacobian taken in eval mode and
-held fixed; the best checkpoint is then the one with the lowest MSE + weight * penalty on the
+held fixed, linearised at the truth or, with `fixed_point_steps` > 0, at the minimum that many
+Levenberg-Marquardt steps from the truth reach (fixed_point_loss.settle); the best checkpoint is then the one with the lowest MSE + weight * penalty on the
 held-out set.
 
 `coverage_weight_power` p > 0 (an extension) weights each sample's MSE by max(c, 0.04)^-p, c the
@@ -31,7 +32,7 @@ from tqdm import tqdm
 from .atomic_io import atomic_figure, atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_datasets
-from .fixed_point_loss import fixed_point_penalty, fixed_point_shift
+from .fixed_point_loss import fixed_point_penalty, fixed_point_shift, settle
 from .image_blur import GaussianBlur
 from .perception import eval_mode
 
@@ -56,6 +57,7 @@ class TrainConfig:
     fixed_point_blur: float = 2.0
     fixed_point_scale_deg: float = 5.0
     fixed_point_batch: int = 50
+    fixed_point_steps: int = 0
     coverage_weight_power: float = 0.0
     loss_blur_weight: float = 0.0
     loss_blur: float = 2.0
@@ -83,6 +85,9 @@ class TrainConfig:
         batch = self.fixed_point_batch
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
             raise ValueError(f"Expected fixed_point_batch an int >= 1; got {batch!r}")
+        steps = self.fixed_point_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"Expected fixed_point_steps an int >= 0; got {steps!r}")
         if self.fixed_point_weight > 0 and self.fixed_point_batch > self.batch_size:
             raise ValueError(f"Expected fixed_point_batch <= batch_size ({self.batch_size}) with the fixed-point "
                              f"penalty on; got {self.fixed_point_batch}")
@@ -93,7 +98,8 @@ RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on
 
 def _run_identity(config: dict) -> dict:
     config = {"dropout": 0.15, "width": 1, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
-              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "coverage_weight_power": 0.0,
+              "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "fixed_point_steps": 0,
+              "coverage_weight_power": 0.0,
               "loss_blur_weight": 0.0, "loss_blur": 2.0, **config}  # states written before these were settings
     return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
 
@@ -168,13 +174,21 @@ def _fixed_point_loss(model: ConvDecoder, angles: torch.Tensor, images: torch.Te
                       pred: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(penalty (rad^2), delta (B, n) rad) of fixed_point_loss on angles (B, n) rad and images
     (B, 1, 56, 80), the Jacobian and (unless given) the prediction taken in eval mode, the
-    prediction with its graph. pred: the network's output on them, when it is the eval-mode one
+    prediction with its graph, at the truth or at the minimum settle reaches with
+    cfg.fixed_point_steps. pred: the network's output at the truth, when it is the eval-mode one
     (no dropout)."""
     with eval_mode(model):
-        with torch.no_grad():
-            jac = model.jacobian(angles)[1]
-        pred = model(angles) if pred is None else pred
+        if cfg.fixed_point_steps:
+            at, jac = settle(model.jacobian, angles, images, steps=cfg.fixed_point_steps, blur=cfg.fixed_point_blur)
+            pred = model(at)
+        else:
+            at = angles
+            with torch.no_grad():
+                jac = model.jacobian(angles)[1]
+            pred = model(angles) if pred is None else pred
     delta = fixed_point_shift(jac, images - pred, blur=cfg.fixed_point_blur)
+    if cfg.fixed_point_steps:  # the value where settle stopped, the gradient the step's there
+        delta = (at - angles) + delta - delta.detach()
     return fixed_point_penalty(delta, math.radians(cfg.fixed_point_scale_deg)), delta
 
 
