@@ -1,15 +1,18 @@
 """Where a decoder's perception would settle at the benchmark's cores, without running it.
 
     python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --trials results/RUN
-        [--results results/RUN] [--level 1] [--blur 2] [--worst K] [--noise-split] [--out FILE.json]
-    python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --seeds 0 1 2 ... [--noise-split]
+        [--results results/RUN] [--level 1] [--blur 2] [--steps K] [--worst K] [--noise-split]
         [--out FILE.json]
+    python experiments/fixed_point_shift.py CHECKPOINT [CHECKPOINT ...] --seeds 0 1 2 ... [--steps K]
+        [--noise-split] [--out FILE.json]
 
 For each core of the run's trials.npz (its true pose q and the world's view x there) it takes the
 checkpoint's linearised fixed-point shift delta = (J^T B^2 J)^-1 J^T B^2 (x - g(q))
 (pixelai.fixed_point_loss, B the benchmark's 2-px perception blur) and prints the mean |delta|
 per joint over the cores: what the per-joint MAE of perception would be if every test of a core
-ended at its linearised fixed point. With --results (a perception run of the first checkpoint on those
+ended at its linearised fixed point. With --steps K it takes instead the minimum itself, where K
+Levenberg-Marquardt steps from the truth settle (pixelai.fixed_point_loss.settle; 20 reach it on
+the shipped decoders), which also follows the image error past the first Newton step. With --results (a perception run of the first checkpoint on those
 trials) it also prints, per joint, the correlation between delta and the run's per-core mean
 signed error mu - q at --level, and the run's mean |that bias|: how much of the measured error the
 shift explains. With --worst K it lists the first checkpoint's K cores of the largest |delta| (summed
@@ -40,17 +43,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.conv_decoder import ConvDecoder  # noqa: E402
-from pixelai.fixed_point_loss import fixed_point_shift  # noqa: E402
+from pixelai.fixed_point_loss import fixed_point_shift, settle  # noqa: E402
 from perception_error_breakdown import core_coverage, load_trials  # noqa: E402
 from perception_over_seeds import over_seeds, print_over_seeds  # noqa: E402
 
 
-def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float) -> np.ndarray:
-    """(C, n) delta in degrees at each core (float64)."""
+def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float, steps: int = 0) -> np.ndarray:
+    """(C, n) delta in degrees at each core (float64): linearised, or with steps > 0 the settled
+    minimum's mu* - q."""
     model = ConvDecoder.from_checkpoint(checkpoint).eval()
-    g, jac = model.jacobian(torch.as_tensor(cores, dtype=torch.float32))
-    residual = torch.as_tensor(views, dtype=torch.float64) - g.double().reshape(views.shape)
-    return np.degrees(fixed_point_shift(jac.double(), residual, blur=blur).numpy())
+    q, x = torch.as_tensor(cores, dtype=torch.float64), torch.as_tensor(views, dtype=torch.float64)
+
+    def jacobian(mu):  # the decoder's float32 pass, the solves in float64
+        return tuple(t.double() for t in model.jacobian(mu.float()))
+
+    if steps:
+        return np.degrees((settle(jacobian, q, x, steps=steps, blur=blur)[0] - q).numpy())
+    g, jac = jacobian(q)
+    return np.degrees(fixed_point_shift(jac, x - g.reshape(x.shape), blur=blur).numpy())
 
 
 def clean_views(cores: np.ndarray) -> np.ndarray:
@@ -88,7 +98,8 @@ def run_bias(results: Path, level: int, n_cores: int) -> np.ndarray:
     return np.array([signed[core == c].mean(axis=0) for c in range(n_cores)])
 
 
-def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None, split: bool = False) -> dict:
+def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None, split: bool = False,
+                 steps: int = 0) -> dict:
     """Mean |delta| per joint at the cores of each trial seed, and over the seeds, per checkpoint
     (with split: also its decoder's and noise's parts, each over the seeds)."""
     from tqdm import tqdm
@@ -97,10 +108,10 @@ def seeds_report(checkpoints: list, seeds: list, blur: float, out: Path | None, 
 
     sets = {seed: build_trial_set(TrialConfig(seed=seed, tests_per_core=1))
             for seed in tqdm(seeds, desc="building cores")}  # the cores do not depend on tests_per_core
-    report = {"seeds": seeds, "blur": blur, "cores": sets[seeds[0]].config.n_cores, "checkpoints": {}}
+    report = {"seeds": seeds, "blur": blur, "steps": steps, "cores": sets[seeds[0]].config.n_cores, "checkpoints": {}}
     clean = {seed: clean_views(ts.cores) for seed, ts in sets.items()} if split else {}
     for path in checkpoints:
-        shifts = {seed: core_shifts(path, ts.cores, ts.core_images, blur) for seed, ts in sets.items()}
+        shifts = {seed: core_shifts(path, ts.cores, ts.core_images, blur, steps) for seed, ts in sets.items()}
         per_seed = np.array([np.abs(shift).mean(axis=0) for shift in shifts.values()])
         entry = over_seeds(seeds, per_seed)
         report["checkpoints"][str(path)] = entry
@@ -146,6 +157,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--level", type=int, default=1, choices=(1, 2, 3), help="level of that run (default: %(default)s)")
     ap.add_argument("--blur", type=float, default=2.0,
                     help="perception's error blur (px; the benchmark's decoder default: %(default)s)")
+    ap.add_argument("--steps", type=int, default=0,
+                    help="Levenberg-Marquardt steps from the truth to the minimum itself; 0: the linearised shift "
+                         "(default: %(default)s)")
     ap.add_argument("--worst", type=int, default=0,
                     help="with --trials: list the first checkpoint's K cores of the largest shift (default: none)")
     ap.add_argument("--noise-split", action="store_true",
@@ -155,23 +169,30 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if args.blur < 0:
         ap.error(f"Expected --blur >= 0 (pixels); got {args.blur}")
+    if args.steps < 0:
+        ap.error(f"Expected --steps >= 0; got {args.steps}")
+    if args.steps and args.noise_split:
+        ap.error("Expected --noise-split with the linearised shift (--steps 0), which is linear in the residual; "
+                 f"got --steps {args.steps}")
     if args.worst < 0:
         ap.error(f"Expected --worst >= 0 (cores); got {args.worst}")
     if args.seeds is not None:
         for given, name in ((args.results is not None, "--results"), (args.worst > 0, "--worst")):
             if given:
                 ap.error(f"Expected {name} with --trials (the run's own trial set); got it with --seeds")
-        return seeds_report(args.checkpoints, args.seeds, args.blur, args.out, split=args.noise_split)
+        return seeds_report(args.checkpoints, args.seeds, args.blur, args.out, split=args.noise_split,
+                            steps=args.steps)
     trials_file = args.trials / "trials.npz"
     if not trials_file.is_file():
         ap.error(f"Expected a benchmark's trials.npz in {args.trials}; got no such file")
     trials = np.load(trials_file)
     cores, views = trials["cores"], trials["core_images"]
-    report = {"trials": str(args.trials), "blur": args.blur, "cores": len(cores), "checkpoints": {}}
+    report = {"trials": str(args.trials), "blur": args.blur, "steps": args.steps, "cores": len(cores),
+              "checkpoints": {}}
     shifts = {}
     clean = clean_views(cores) if args.noise_split else None
     for path in args.checkpoints:
-        shifts[path] = core_shifts(path, cores, views, args.blur)
+        shifts[path] = core_shifts(path, cores, views, args.blur, args.steps)
         mean_abs = np.abs(shifts[path]).mean(axis=0)
         report["checkpoints"][str(path)] = {j: round(float(v), 3) for j, v in zip(JOINT_NAMES, mean_abs)}
         print(f"{path}: mean |shift| at the {len(cores)} cores (deg) " +

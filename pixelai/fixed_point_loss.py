@@ -86,6 +86,18 @@ def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, 
     return mu, jac
 
 
+def settled_shift(jacobian, predict, angles: torch.Tensor, images: torch.Tensor, *, steps: int,
+                  blur: float = 0.0, damping: float = 1e-3) -> torch.Tensor:
+    """delta (B, n) rad: mu* - q, mu* where `settle` stops from the true poses q (angles), with
+    the gradient of the step fixed_point_shift takes there, J held fixed: through predict(mu*)
+    (B, C, H, W) or (B, P), the differentiable g, the implicit-function gradient of mu* in g's
+    parameters. steps 0: the linearised shift at the truth, fixed_point_shift's. jacobian, images,
+    blur and damping as settle's."""
+    at, jac = settle(jacobian, angles, images, steps=steps, blur=blur, damping=damping)
+    step = fixed_point_shift(jac, images - predict(at).reshape(images.shape), blur=blur, damping=damping)
+    return step if steps == 0 else (at - angles) + step - step.detach()
+
+
 def fixed_point_penalty(delta: torch.Tensor, scale: float) -> torch.Tensor:
     """Mean pseudo-Huber loss of ||delta|| per sample, in rad^2: ||delta||^2 / 2 below `scale`
     (rad), growing as scale * ||delta|| above it, so that a few views the model cannot yet place

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from .atomic_io import atomic_figure, atomic_text
 from .conv_decoder import ConvDecoder, atomic_torch_save
 from .data import load_datasets
-from .fixed_point_loss import fixed_point_penalty, fixed_point_shift, settle
+from .fixed_point_loss import fixed_point_penalty, fixed_point_shift, settled_shift
 from .image_blur import GaussianBlur
 from .perception import eval_mode
 
@@ -178,17 +178,13 @@ def _fixed_point_loss(model: ConvDecoder, angles: torch.Tensor, images: torch.Te
     cfg.fixed_point_steps. pred: the network's output at the truth, when it is the eval-mode one
     (no dropout)."""
     with eval_mode(model):
-        if cfg.fixed_point_steps:
-            at, jac = settle(model.jacobian, angles, images, steps=cfg.fixed_point_steps, blur=cfg.fixed_point_blur)
-            pred = model(at)
+        if cfg.fixed_point_steps or pred is None:
+            delta = settled_shift(model.jacobian, model, angles, images, steps=cfg.fixed_point_steps,
+                                  blur=cfg.fixed_point_blur)
         else:
-            at = angles
             with torch.no_grad():
                 jac = model.jacobian(angles)[1]
-            pred = model(angles) if pred is None else pred
-    delta = fixed_point_shift(jac, images - pred, blur=cfg.fixed_point_blur)
-    if cfg.fixed_point_steps:  # the value where settle stopped, the gradient the step's there
-        delta = (at - angles) + delta - delta.detach()
+            delta = fixed_point_shift(jac, images - pred, blur=cfg.fixed_point_blur)
     return fixed_point_penalty(delta, math.radians(cfg.fixed_point_scale_deg)), delta
 
 

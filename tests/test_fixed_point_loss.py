@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pixelai import ConvDecoder, InferenceParams, perceive
-from pixelai.fixed_point_loss import fixed_point_penalty, fixed_point_shift
+from pixelai.fixed_point_loss import fixed_point_penalty, fixed_point_shift, settle, settled_shift
 from pixelai.free_energy import jacobian_forward
 from pixelai.training import TrainConfig, train
 
@@ -59,6 +59,97 @@ def test_shift_checks_shapes_and_is_differentiable():
         fixed_point_shift(jac.float(), residual)
 
 
+def _blurred_error(model, mu, images, blur):
+    from pixelai.image_blur import GaussianBlur
+
+    residual = images - model(mu)
+    return ((GaussianBlur(blur)(residual) if blur else residual) ** 2).flatten(1).sum(1)
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.8])
+def test_settle_reaches_the_linear_models_least_squares_minimum(blur):
+    model = LinearModel()
+    q = torch.tensor([[0.2, -0.1], [0.0, 0.1]], dtype=torch.float64)
+    residual = 0.02 * torch.linspace(-1, 1, 24, dtype=torch.float64).reshape(2, 1, 3, 4) ** 2
+    images = model(q) + residual
+    mu, jac = settle(lambda m: jacobian_forward(model, m), q, images, steps=6, blur=blur)
+    jac_q = jacobian_forward(model, q)[1]
+    torch.testing.assert_close(mu - q, fixed_point_shift(jac_q, residual, blur=blur, damping=0.0), rtol=0, atol=1e-9)
+    torch.testing.assert_close(jac, jac_q)
+    assert (mu - q).abs().max() > 1e-3
+
+
+def test_settle_ends_at_a_minimum_of_a_nonlinear_model():
+    model = SmoothModel(w_scale=4.0)
+    q = torch.tensor([[0.1, 0.15], [-0.2, 0.05], [0.25, -0.2]], dtype=torch.float64)
+    images = model(q + torch.tensor([[0.8, -0.8]], dtype=torch.float64)) + 0.03
+    jacobian = lambda m: jacobian_forward(model, m)  # noqa: E731
+    errors = [_blurred_error(model, settle(jacobian, q, images, steps=k)[0], images, 0.0) for k in (0, 1, 2, 4, 8)]
+    for before, after in zip(errors, errors[1:]):
+        assert (after <= before).all()
+    mu, jac = settle(jacobian, q, images, steps=40)
+    grad = (jac.transpose(1, 2) @ (images - model(mu)).flatten(1).unsqueeze(2)).squeeze(2)
+    grad0 = (jacobian(q)[1].transpose(1, 2) @ (images - model(q)).flatten(1).unsqueeze(2)).squeeze(2)
+    assert (grad.norm(dim=1) < 1e-6 * grad0.norm(dim=1)).all()  # J^T r = 0: a stationary point
+    with pytest.raises(ValueError, match="steps an int >= 0"):
+        settle(jacobian, q, images, steps=-1)
+
+
+def test_settle_undoes_a_step_that_raises_the_error_and_damps_the_next():
+    model = SmoothModel()
+    q = torch.tensor([[0.1, 0.15], [-0.2, 0.05]], dtype=torch.float64)
+    images = model(q + 0.1) + 0.01
+
+    def too_flat(mu):  # a Jacobian 10x too small: every full Gauss-Newton step is 10x too long
+        g, jac = jacobian_forward(model, mu)
+        return g, 0.1 * jac
+
+    torch.testing.assert_close(settle(too_flat, q, images, steps=1)[0], q)  # undone
+    errors = [_blurred_error(model, settle(too_flat, q, images, steps=k)[0], images, 0.0) for k in (0, 4, 8, 30)]
+    for before, after in zip(errors, errors[1:]):
+        assert (after <= before).all()
+    assert (errors[-1] < 0.5 * errors[0]).all()  # the damped steps, shorter, go downhill
+
+
+def test_settled_shift_has_the_implicit_function_gradient_of_the_minimum():
+    model = SmoothModel(trainable=True)
+    q = torch.tensor([[0.1, 0.15], [-0.2, 0.05]], dtype=torch.float64)
+    with torch.no_grad():  # a view of a pose near q, a little off the model: a small residual at the minimum
+        images = model(q + torch.tensor([[0.02, -0.03]], dtype=torch.float64)) + 1e-4 * torch.linspace(
+            -1, 1, 20, dtype=torch.float64).reshape(1, 1, 4, 5)
+    weights = torch.tensor([[1.0, -2.0], [0.5, 1.5]], dtype=torch.float64)
+
+    def settled():
+        return settled_shift(lambda m: jacobian_forward(model, m), model, q, images, steps=30, blur=0.8,
+                             damping=1e-8)  # no damping's bias in the gradient
+
+    delta = settled()
+    with torch.no_grad():
+        mu = settle(lambda m: jacobian_forward(model, m), q, images, steps=30, blur=0.8, damping=1e-8)[0]
+    torch.testing.assert_close(delta.detach(), mu - q)  # the value is where settle stopped
+    (delta * weights).sum().backward()
+    direction = torch.randn(model.W.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    analytic = float((model.W.grad * direction).sum())
+    h, moved = 1e-5, []
+    for sign in (1, -1):
+        with torch.no_grad():
+            model.W += sign * h * direction
+            moved.append(float((settled() * weights).sum()))
+            model.W -= sign * h * direction
+    numeric = (moved[0] - moved[1]) / (2 * h)
+    assert abs(numeric) > 1e-3 and analytic == pytest.approx(numeric, rel=1e-3)
+
+
+def test_settled_shift_with_no_steps_is_the_linearised_shift():
+    model = SmoothModel(trainable=True)
+    q = torch.tensor([[0.1, 0.15]], dtype=torch.float64)
+    images = (model(q) + 0.01).detach()
+    delta = settled_shift(lambda m: jacobian_forward(model, m), model, q, images, steps=0)
+    jac = jacobian_forward(model, q)[1]
+    torch.testing.assert_close(delta.detach(), fixed_point_shift(jac, (images - model(q)).detach()))
+    assert delta.requires_grad
+
+
 def test_penalty_is_quadratic_below_its_scale_and_linear_above():
     small = torch.tensor([[1e-4, 0.0]], dtype=torch.float64)
     assert fixed_point_penalty(small, 0.1).item() == pytest.approx(0.5e-8, rel=1e-4)
@@ -82,6 +173,26 @@ def test_training_with_the_penalty_records_it_and_selects_on_it(dataset, tmp_pat
     assert best["train_config"]["fixed_point_weight"] == 0.5
 
 
+def test_training_on_the_settled_minimum(dataset, tmp_path):  # noqa: F811
+    from pixelai.data import load_dataset
+    from pixelai.training import _fixed_point_loss
+
+    cfg = TrainConfig(**{**CFG, "max_steps": 20}, fixed_point_weight=0.5, fixed_point_batch=8, fixed_point_steps=3)
+    train(dataset, tmp_path, cfg, show_progress=False)
+    hist = json.loads((tmp_path / "history.json").read_text())
+    assert len(hist["test_shift_deg"]) == 2
+    model = ConvDecoder.from_checkpoint(tmp_path / "best.pt")
+    assert torch.load(tmp_path / "best.pt", weights_only=True)["metadata"]["train_config"]["fixed_point_steps"] == 3
+    data = load_dataset(dataset)
+    angles, images = torch.as_tensor(data["angles"][:6]), torch.as_tensor(data["images"][:6])
+    _, delta = _fixed_point_loss(model, angles, images, cfg)
+    with torch.no_grad():
+        mu = settle(model.eval().jacobian, angles, images, steps=3, blur=cfg.fixed_point_blur)[0]
+    torch.testing.assert_close(delta.detach(), mu - angles)
+    linear = _fixed_point_loss(model, angles, images, TrainConfig(fixed_point_weight=0.5))[1]
+    assert not torch.allclose(delta, linear)
+
+
 def test_penalty_reaches_the_weights_and_leaves_the_mode(dataset):  # noqa: F811
     from pixelai.data import load_dataset
     from pixelai.training import _fixed_point_loss
@@ -101,7 +212,8 @@ def test_penalty_reaches_the_weights_and_leaves_the_mode(dataset):  # noqa: F811
 @pytest.mark.parametrize("bad", [dict(fixed_point_weight=-1.0), dict(fixed_point_weight=float("inf")),
                                  dict(fixed_point_scale_deg=0.0), dict(fixed_point_scale_deg=float("inf")),
                                  dict(fixed_point_blur=float("nan")), dict(fixed_point_batch=0),
-                                 dict(fixed_point_batch=8.5), dict(fixed_point_weight=0.1, fixed_point_batch=300)])
+                                 dict(fixed_point_batch=8.5), dict(fixed_point_weight=0.1, fixed_point_batch=300),
+                                 dict(fixed_point_steps=-1), dict(fixed_point_steps=2.5)])
 def test_bad_fixed_point_settings_are_refused(bad):
     with pytest.raises(ValueError, match="fixed_point"):
         TrainConfig(**bad)
@@ -133,8 +245,15 @@ def test_fixed_point_shift_script_reports_the_shift_at_each_core(monkeypatch, tm
     np.testing.assert_allclose(list(report["checkpoints"][str(SHIPPED_CHECKPOINT)].values()),
                                np.abs(got).mean(axis=0), atol=6e-4)  # rounded to 1e-3 deg
     assert json.loads((tmp_path / "shift.json").read_text()) == report
+    settled = core_shifts(SHIPPED_CHECKPOINT, cores.numpy(), views, 2.0, steps=20)
+    np.testing.assert_allclose(settled, 2.0, atol=0.02)  # the minimum itself: the pose the views are of
+    report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--steps", "20"])
+    assert report["steps"] == 20
+    np.testing.assert_allclose(list(report["checkpoints"][str(SHIPPED_CHECKPOINT)].values()), 2.0, atol=0.02)
     with pytest.raises(SystemExit):
         main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path / "none")])
+    with pytest.raises(SystemExit):  # the noise split is of the linearised shift, linear in the residual
+        main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--steps", "5", "--noise-split"])
 
 
 def test_fixed_point_shift_script_over_trial_seeds(monkeypatch, tmp_path):
