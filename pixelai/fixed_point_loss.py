@@ -13,8 +13,8 @@ small, so a small image residual moves the minimum far while adding little to th
 
 Linearised at the truth, a network can lower delta without moving the minimum itself (the image
 error past the first Newton step is not seen), so `settle` finds the minimum first: a few
-Levenberg-Marquardt steps from the truth to mu*, then delta = (mu* - q) + the same step taken at
-mu*. Its gradient in the network's parameters, with J held fixed at mu*, is the implicit-function
+Levenberg-Marquardt steps from the truth to mu*, and `settled_shift` is delta = mu* - q in value,
+with the gradient of the step above taken at mu*, J held fixed there: the implicit-function
 gradient of mu* under the Gauss-Newton metric, d mu*/d theta = -H^-1 J^T B^2 d g(mu*)/d theta.
 """
 
@@ -61,7 +61,7 @@ def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, 
     (B, P), dg/dmu (B, P, n)), e.g. ConvDecoder.jacobian in eval mode, called `steps` + 1 times
     under no_grad; images (B, C, H, W) the views x there, P = C * H * W; blur as fixed_point_shift's.
     """
-    if not (isinstance(steps, int) and steps >= 0):
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"Expected steps an int >= 0; got {steps!r}")
     smooth = GaussianBlur(blur) if blur else None
 

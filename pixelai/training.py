@@ -8,8 +8,8 @@ stops once the test error has not improved for `patience` steps.
 with the network (pixelai.fixed_point_loss): the shift of its fixed point from the true pose, on
 the first `fixed_point_batch` samples of each mini-batch, with the Jacobian taken in eval mode and
 held fixed, linearised at the truth or, with `fixed_point_steps` > 0, at the minimum that many
-Levenberg-Marquardt steps from the truth reach (fixed_point_loss.settle); the best checkpoint is then the one with the lowest MSE + weight * penalty on the
-held-out set.
+Levenberg-Marquardt steps from the truth reach (fixed_point_loss.settle); the best checkpoint is
+then the one with the lowest MSE + weight * penalty on the held-out set.
 
 `coverage_weight_power` p > 0 (an extension) weights each sample's MSE by max(c, 0.04)^-p, c the
 share of its image the arm covers, normalised to a mean weight of 1 over the training set: the views
