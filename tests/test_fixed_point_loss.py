@@ -9,7 +9,7 @@ import torch
 
 from pixelai import ConvDecoder, InferenceParams, perceive
 from pixelai.fixed_point_loss import fixed_point_penalty, fixed_point_shift, settle, settled_shift
-from pixelai.free_energy import jacobian_forward
+from pixelai.free_energy import jacobian_forward, jacobian_gradient
 from pixelai.training import TrainConfig, train
 
 from .test_training import CFG, dataset  # noqa: F401  (the synthetic blob dataset fixture)
@@ -88,8 +88,8 @@ def test_settle_ends_at_a_minimum_of_a_nonlinear_model():
     for before, after in zip(errors, errors[1:]):
         assert (after <= before).all()
     mu, jac = settle(jacobian, q, images, steps=40)
-    grad = (jac.transpose(1, 2) @ (images - model(mu)).flatten(1).unsqueeze(2)).squeeze(2)
-    grad0 = (jacobian(q)[1].transpose(1, 2) @ (images - model(q)).flatten(1).unsqueeze(2)).squeeze(2)
+    grad = jacobian_gradient(jac, images - model(mu))
+    grad0 = jacobian_gradient(jacobian(q)[1], images - model(q))
     assert (grad.norm(dim=1) < 1e-6 * grad0.norm(dim=1)).all()  # J^T r = 0: a stationary point
     with pytest.raises(ValueError, match="steps an int >= 0"):
         settle(jacobian, q, images, steps=-1)
