@@ -1,12 +1,14 @@
 """Why perception ends far off: the model's own minimum, or a search that stopped short of it?
 
     python experiments/gross_errors.py --results results/RUN [--model decoder] [--model-option KEY=VALUE]
-        [--levels 1 2] [--threshold 5] [--datasets data/a.npz data/b.npz ...] [--radius 0.1] [--out FILE.json]
+        [--levels 1 2] [--threshold 5] [--datasets data/a.npz data/b.npz ...] [--radius 0.1] [--world]
+        [--out FILE.json]
 
 For each perception trial of a benchmark run with a joint more than --threshold deg from the
 truth (a gross error), it evaluates the model's perception objective, the squared error
 |B (x - g(mu))|^2 that perception lowers (B the run's perception blur for the model, x the
-core's observation from the run's trials.npz), at the trial's final belief and at the true pose:
+core's observation from the run's trials.npz; the Cauchy objective where the run set the model a
+perception_robust_scale), at the trial's final belief and at the true pose:
 - F(truth) > F(end): the model's minimum is off (a better search would not help; the model must
   improve where the view is);
 - F(truth) <= F(end): perception stopped at a worse point than the truth, a search failure.
@@ -15,6 +17,11 @@ A fused model is evaluated through its likelihood with its fixed precisions.
 Per core with gross errors it lists the trials of each kind and, with --datasets (training sets
 of `pixelai make-dataset`), how many training poses lie within --radius rad of the core in every
 joint, beside the median count over all the run's cores: how densely the model was trained there.
+With --world it also renders the simulated NAO's own view at each final belief (no pixel noise)
+and at the truth, and scores them by the same objective: where the world's view at the end
+scores well above its view at the truth (the camera noise alone), the camera tells the two poses
+apart, and the wrong minimum is the model's rendering, not an ambiguity of the view (which no
+forward model could resolve).
 Prints a table and writes the figures as JSON (default: beside trials.csv).
 """
 
@@ -35,19 +42,43 @@ from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
 from pixelai.image_blur import GaussianBlur  # noqa: E402
 from pixelai.perception import sensory_form  # noqa: E402
+from pixelai.robust_likelihood import cauchy_cost  # noqa: E402
 from perception_error_breakdown import load_trials  # noqa: E402
 
 
-def perception_objective(model, images: torch.Tensor, mu: torch.Tensor, blur: float) -> torch.Tensor:
+def perception_objective(model, images: torch.Tensor, mu: torch.Tensor, blur: float,
+                         robust_scale: float | None = None) -> torch.Tensor:
     """|B (x - g(mu))|^2 (N,) for images (N, 1, H, W) in [0, 1] and mu (N, n) rad; B a Gaussian
-    blur of std `blur` pixels (0: none). A model with a likelihood is compared through it."""
+    blur of std `blur` pixels (0: none). A model with a likelihood is compared through it. With
+    robust_scale c, the Cauchy objective that perception then lowers, summed over the pixels
+    (2 sum (c^2 / 2) log(1 + e^2 / c^2), the squared error for small e)."""
     module, observe = sensory_form(model)
     x = images if observe is None else observe(images)
     with torch.no_grad():
-        e = x - module(mu).reshape(x.shape)
-        if blur > 0:
-            e = GaussianBlur(blur)(e)
+        return _objective(x - module(mu).reshape(x.shape), blur, robust_scale)
+
+
+def _objective(e: torch.Tensor, blur: float, robust_scale: float | None) -> torch.Tensor:
+    """(N,) the objective of an error e (N, C, H, W): through the blur, squared or Cauchy, summed."""
+    if blur > 0:
+        e = GaussianBlur(blur)(e)
+    if robust_scale is not None:
+        return 2 * cauchy_cost(e, robust_scale) * e[0].numel()
     return (e.flatten(1) ** 2).sum(dim=1)
+
+
+def world_objective(images: torch.Tensor, mu: np.ndarray, blur: float, robust_scale: float | None = None) -> np.ndarray:
+    """|B (x - world(mu))|^2 (N,) (Cauchy with robust_scale, as perception_objective): the simulated
+    NAO's noise-free view at each mu (N, n) rad, clipped to the joint limits, against the
+    observations images (N, 1, H, W)."""
+    from pixelai.constants import JOINT_LIMITS, JOINT_NAMES
+    from renderers.nao_world import NaoWorld
+
+    lower, upper = np.array([JOINT_LIMITS[name] for name in JOINT_NAMES], dtype=np.float64).T
+    with NaoWorld(noise_std=0.0) as world:
+        views = np.array([world.reset(np.clip(q, lower, upper)) for q in np.asarray(mu, dtype=np.float64)])
+    return _objective(images - torch.as_tensor(views, dtype=images.dtype).reshape(images.shape), blur,
+                      robust_scale).numpy()
 
 
 def classify(f_end: np.ndarray, f_truth: np.ndarray) -> np.ndarray:
@@ -80,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold", type=float, default=5.0, help="deg: a gross error (default: %(default)s)")
     ap.add_argument("--datasets", nargs="+", type=Path, default=[], help="training sets to count poses near the cores")
     ap.add_argument("--radius", type=float, default=0.1, help="rad, per joint, for --datasets (default: %(default)s)")
+    ap.add_argument("--world", action="store_true",
+                    help="also score the simulated NAO's own view at each final belief (module docstring)")
     ap.add_argument("--out", type=Path, default=None, help="JSON output (default: RESULTS/gross_errors.json)")
     args = ap.parse_args(argv)
     for name in ("trials.csv", "trials.npz", "config.json"):
@@ -96,6 +129,7 @@ def main(argv=None) -> int:
         if len(options) != len(args.model_option):
             ap.error(f"Expected --model-option KEY=VALUE; got {args.model_option}")
     blur = dict(config.get("perception_blur", [])).get(args.model, 0.0)
+    robust = dict(config.get("perception_robust_scale", [])).get(args.model)
     model = load_forward_model(args.model, **options).eval()
     trials = TrialSet.load(args.results / "trials.npz")
     near = None
@@ -109,6 +143,7 @@ def main(argv=None) -> int:
         near = poses_near(trials.cores, np.concatenate(poses), args.radius)
 
     report = {"results": str(args.results), "model": args.model, "options": options, "blur": blur,
+              "robust_scale": robust,
               "threshold_deg": args.threshold, "levels": {}}
     if near is not None:
         report.update(datasets=[str(p) for p in args.datasets], radius=args.radius,
@@ -121,9 +156,11 @@ def main(argv=None) -> int:
         n, core, mu, truth, err = got
         images = torch.as_tensor(trials.core_images[core])
         dtype = images.dtype
-        f_end = perception_objective(model, images, torch.as_tensor(mu, dtype=dtype), blur).numpy()
-        f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur).numpy()
+        f_end = perception_objective(model, images, torch.as_tensor(mu, dtype=dtype), blur, robust).numpy()
+        f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur, robust).numpy()
         kind = classify(f_end, f_truth)
+        f_world = world_objective(images, mu, blur, robust) if args.world else None
+        f_world_truth = world_objective(images, truth, blur, robust) if args.world else None
         per_core = {}
         for c in np.unique(core):
             sel = core == c
@@ -132,6 +169,9 @@ def main(argv=None) -> int:
                      "objective_end": float(np.median(f_end[sel])), "objective_truth": float(f_truth[sel][0])}
             if near is not None:
                 entry["poses_near"] = int(near[c])
+            if f_world is not None:
+                entry["objective_world_end"] = float(np.median(f_world[sel]))
+                entry["objective_world_truth"] = float(f_world_truth[sel][0])
             per_core[int(c)] = entry
         report["levels"][level] = {"trials": n, "gross": int(len(core)),
                                    "model_minimum": int((kind == "model minimum").sum()),
@@ -141,6 +181,8 @@ def main(argv=None) -> int:
               f"{len(core) - failures} at the model's own minimum, {failures} search failure{'s' * (failures != 1)}")
         for c, e in per_core.items():
             dens = "" if near is None else f", {e['poses_near']} training poses near (median {np.median(near):.0f})"
+            if f_world is not None:
+                dens += f", world at the end {e['objective_world_end']:.3f} vs truth {e['objective_world_truth']:.3f}"
             print(f"  core {c:3d}: {e['trials']} trial{'s' * (e['trials'] != 1)} ({e['model_minimum']} at the model's "
                   f"minimum), mean error "
                   f"{' / '.join(f'{v:.1f}' for v in e['mean_error_deg'])} deg, objective at the end "

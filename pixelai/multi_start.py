@@ -26,6 +26,7 @@ import torch
 from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
 from .image_blur import GaussianBlur
 from .perception import check_beliefs, check_images, eval_mode, sensory_form
+from .robust_likelihood import cauchy_cost, check_robust_scale
 
 MAX_DRAWS_PER_CANDIDATE = 100
 
@@ -80,17 +81,22 @@ def _blur(error_blur: float) -> GaussianBlur | None:
     return GaussianBlur(error_blur) if error_blur > 0 else None
 
 
-def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, batch_size: int = 256) -> torch.Tensor:
+def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, robust_scale: float | None = None,
+                 batch_size: int = 256) -> torch.Tensor:
     """(B,) mean squared prediction error of beliefs mu (B, n) rad on images (B, 1, H, W) in [0, 1],
     through a Gaussian low-pass of std error_blur pixels (0: none), in the model's sensory form
-    (FusedModel: its likelihood's channels at the fixed precisions). NaN beliefs give NaN."""
+    (FusedModel: its likelihood's channels at the fixed precisions). NaN beliefs give NaN. With
+    robust_scale c: the Cauchy free energy per pixel instead (robust_likelihood.cauchy_cost), what
+    perceive with that robust_scale lowers."""
     mu = torch.as_tensor(mu)
     bad = ~torch.isfinite(mu).all(dim=1)
     safe = check_beliefs(model, torch.where(bad[:, None], torch.zeros_like(mu), mu), name="mu", clamp_to_limits=False)
     x = check_images(model, images, safe)
     blur = _blur(error_blur)
+    robust = check_robust_scale(robust_scale)
     e = _observed(model, x, blur) - _predicted(model, safe, blur, batch_size)
-    return torch.where(bad, torch.full_like(e[:, 0], math.nan), e.pow(2).mean(dim=1))
+    cost = e.pow(2).mean(dim=1) if robust is None else cauchy_cost(e, robust)
+    return torch.where(bad, torch.full_like(e[:, 0], math.nan), cost)
 
 
 def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, count: int, *,

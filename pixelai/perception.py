@@ -29,6 +29,7 @@ from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, jacobian
                           mean_squared, perception_term, predict_with_graph, prediction_error, to_normalized)
 from .image_blur import GaussianBlur
 from .inference_params import GRADIENT_SPACES, InferenceParams
+from .robust_likelihood import cauchy_cost, cauchy_weights, check_robust_scale
 
 LIMIT_SLACK = 1e-6
 """rad: a start this far outside the joint limits is accepted (and clamped), not rejected."""
@@ -193,7 +194,8 @@ METHODS = ("gradient", "newton")
 def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: int, *,
              history: bool = False, early_exit: bool = False, tol: float = 1e-4, patience: int = 20,
              gradient_space: str | None = None, clamp_to_limits: bool = True,
-             method: str = "gradient", error_blur: float = 0.0) -> PerceptionResult:
+             method: str = "gradient", error_blur: float = 0.0,
+             robust_scale: float | None = None) -> PerceptionResult:
     """Batched perceptual inference: `steps` Euler steps of mu_dot = K dg/dmu^T e_v / Sigma_v.
 
     model: a ForwardModel (any module with joint_names mapping (B, n) rad to (B, C, H, W)); one
@@ -215,6 +217,11 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
         the term is dg/dmu^T B (B e_v) / Sigma_v, the Newton step uses B J and B e_v. A model
         that matches the image at some mu has the same fixed point there. The logged error and
         the Sigma_v threshold stay those of e_v itself.
+    robust_scale: c > 0 (image intensity units) for the Cauchy pixel likelihood of
+        pixelai.robust_likelihood instead of the paper's Gaussian (an extension; None: off;
+        newton only): each Newton step weighs the pixels of the (blurred) error by
+        1 / (1 + e^2 / c^2) at the current belief and accepts a step only if it lowers the Cauchy
+        free energy, so pixels the model cannot fit (|e| >> c) stop pulling the belief.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch the trial is marked
     failed (mu NaN) and the others go on.
     """
@@ -231,6 +238,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
             or not (math.isfinite(error_blur) and error_blur >= 0):
         raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
     blur = GaussianBlur(error_blur) if error_blur > 0 else None
+    robust = check_robust_scale(robust_scale)
+    if robust is not None and method != "newton":
+        raise ValueError(f"Expected method='newton' with robust_scale; got method={method!r}")
     mu0 = check_beliefs(model, mu0, clamp_to_limits=clamp_to_limits)
     x_all = check_images(model, images, mu0)
     scale = gradient_scale(model, params.gradient_space if gradient_space is None else gradient_space, mu0)
@@ -285,14 +295,21 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 e_plain = e_fit
                 if weights is not None:
                     e_fit, j_fit = weigh_channels(e_fit, weights), weigh_channels(j_fit, weights, x.shape[1])
-                candidate = mu + laplace_newton_step(j_fit, e_fit, damping=lm)
+                e_step, j_step = e_fit, j_fit
+                if robust is not None:  # IRLS: the pixels weighed by the Cauchy weights at this belief
+                    root_w = cauchy_weights(e_fit, robust).sqrt()
+                    e_step, j_step = e_fit * root_w, j_fit * root_w.reshape(len(mu), -1, 1)
+                candidate = mu + laplace_newton_step(j_step, e_step, damping=lm)
                 if bounds is not None:
                     candidate = torch.maximum(torch.minimum(candidate, bounds[1]), bounds[0])
                 with torch.no_grad():
                     e_new = prediction_error(x, model(candidate))
                     e_new = e_new if blur is None else blur(e_new)
                     e_new = e_new if weights is None else weigh_channels(e_new, weights)
-                    better = mean_squared(e_new) < mean_squared(e_fit)
+                    if robust is None:
+                        better = mean_squared(e_new) < mean_squared(e_fit)
+                    else:
+                        better = cauchy_cost(e_new, robust) < cauchy_cost(e_fit, robust)
                 new_mu = torch.where(better[:, None], candidate, mu)
                 lm = torch.where(better, lm / 3, lm * 10).clamp(1e-6, 1e6)
             else:

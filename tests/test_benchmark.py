@@ -215,6 +215,42 @@ def test_coarse_blur_defaults_to_the_shaded_silhouette_and_parses_from_the_comma
         config_from_args(args)
 
 
+def test_robust_scale_is_off_by_default_validated_and_reaches_perception():
+    import torch
+
+    from pixelai.benchmark.params import benchmark_params
+    from pixelai.benchmark.runner import run_perception
+    from pixelai.cli import build_parser
+    from pixelai.benchmark.cli import config_from_args
+    from pixelai.perception import perceive
+    from tests.toy_models import SmoothModel
+
+    assert BenchmarkConfig().perception_robust_scale == () and BenchmarkConfig().robust_scale_for("decoder") is None
+    cfg = BenchmarkConfig(perception_robust_scale=(("silhouette", 0.2),))
+    assert cfg.robust_scale_for("silhouette") == 0.2 and cfg.robust_scale_for("decoder") is None
+    with pytest.raises(ValueError, match="perception_robust_scale >= 0"):
+        BenchmarkConfig(perception_robust_scale=-0.1)
+    with pytest.raises(ValueError, match="perception_robust_scale only with method 'newton'"):
+        BenchmarkConfig(perception_robust_scale=0.1, method="gradient")
+    cfg = config_from_args(build_parser().parse_args(["benchmark", "--perception-robust-scale", "decoder=0.3"]))
+    assert cfg.perception_robust_scale == (("decoder", 0.3),) and cfg.to_json()["perception_robust_scale"] == [["decoder", 0.3]]
+    with pytest.raises(SystemExit, match="--perception-robust-scale C or MODEL=C"):
+        config_from_args(build_parser().parse_args(["benchmark", "--perception-robust-scale", "decoder=x"]))
+
+    model = SmoothModel(image_shape=(12, 16), seed=3).float().eval()
+    truth = np.array([[0.1, -0.05], [0.05, 0.1]])
+    with torch.no_grad():
+        images = model(torch.tensor(truth, dtype=torch.float32)).numpy()
+    images[:, :, :2, :3] = np.clip(images[:, :, :2, :3] + 0.4, 0, 1)  # pixels the model cannot draw
+    params = benchmark_params("decoder", "perception", 1)
+    res = run_perception(model, images, truth + 0.1, truth, params, 200, method="newton", robust_scale=0.05)
+    direct = perceive(model, torch.tensor(images), torch.tensor(truth + 0.1, dtype=torch.float32), params, 200,
+                      early_exit=True, method="newton", robust_scale=0.05)
+    gauss = run_perception(model, images, truth + 0.1, truth, params, 200, method="newton")
+    assert np.allclose(res["mu"], direct.mu.double().numpy())
+    assert np.abs(res["mu"] - gauss["mu"]).max() > 1e-3
+
+
 def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command_line():
     from pixelai.benchmark.run import candidate_seed
     from pixelai.cli import build_parser

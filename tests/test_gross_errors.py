@@ -39,6 +39,11 @@ def test_objective_classification_and_density_by_hand(gross_errors):
     by_hand = ((model(off) - x) ** 2).sum() + 0.25 * ((other(off) - x) ** 2).sum()
     assert gross_errors.perception_objective(fused, x, off, 0.0).item() == pytest.approx(by_hand.item(), rel=1e-10)
 
+    c = 0.05
+    e = (model(off) - x).flatten()
+    by_hand = (c ** 2 * torch.log1p((e / c) ** 2)).sum().item()
+    assert gross_errors.perception_objective(model, x, off, 0.0, c).item() == pytest.approx(by_hand, rel=1e-10)
+
     kinds = gross_errors.classify(np.array([1.0, 2.0, 3.0]), np.array([2.0, 1.0, 3.0]))
     assert kinds.tolist() == ["model minimum", "search failure", "search failure"]
     cores = np.array([[0.0, 0.0], [1.0, 1.0]])
@@ -69,5 +74,10 @@ def test_a_run_directory_end_to_end(gross_errors, tmp_path):
     level = report["levels"]["1"]
     assert (level["trials"], level["gross"], level["search_failure"]) == (2, 1, 1)  # the truth fits the view better
     assert level["cores"]["0"]["poses_near"] == 1 and report["blur"] == 2.0
+    assert report["robust_scale"] is None and "objective_world_end" not in level["cores"]["0"]
+    assert gross_errors.main(["--results", str(tmp_path), "--levels", "1", "--world"]) == 0
+    core = json.loads((tmp_path / "gross_errors.json").read_text())["levels"]["1"]["cores"]["0"]
+    # the world's view at the truth differs from the observation by the camera noise alone; 15 deg off it is another view
+    assert core["objective_world_truth"] < 0.05 * core["objective_world_end"]
     with pytest.raises(SystemExit):
         gross_errors.main(["--results", str(tmp_path / "missing")])

@@ -79,6 +79,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="coarse to fine: perception first settles through a low-pass of this std (pixels), then "
                          "through --perception-blur's; one value for every model or MODEL=PIXELS pairs (0: off; "
                          "default: shaded=2, the others off)")
+    ap.add_argument("--perception-robust-scale", nargs="+", default=None, metavar="C|MODEL=C",
+                    help="perception's Cauchy pixel likelihood (an extension, pixelai.robust_likelihood; --method "
+                         "newton): pixels whose prediction error is well above C (image intensity, e.g. 0.1) stop "
+                         "pulling the belief; one value for every model or MODEL=C pairs (0: off; default: off, "
+                         "the paper's Gaussian)")
     ap.add_argument("--perception-starts", type=per_level_count, default=1, metavar="K",
                     help="multi-start perception (an extension, pixelai.multi_start): each trial also starts from "
                          "K - 1 poses screened from --perception-candidates poses of the authors' Gaussian, and "
@@ -158,7 +163,7 @@ def config_from_args(args):
 
     options = parse_model_options(args.model_option, args.models)
 
-    def per_model(values, flag):
+    def per_model(values, flag, unit="PIXELS"):
         if values is None:
             return None
         try:
@@ -168,10 +173,11 @@ def config_from_args(args):
                 return tuple((m, float(v)) for m, v in (text.split("=", 1) for text in values))
         except ValueError:
             pass
-        raise SystemExit(f"Expected {flag} PIXELS or MODEL=PIXELS pairs; got {values}")
+        raise SystemExit(f"Expected {flag} {unit} or MODEL={unit} pairs; got {values}")
 
     blur = per_model(args.perception_blur, "--perception-blur")
     coarse = per_model(args.perception_coarse_blur, "--perception-coarse-blur")
+    robust = per_model(args.perception_robust_scale, "--perception-robust-scale", "C")
 
     def pick(value, key, full):
         return value if value is not None else (QUICK[key] if args.quick else full)
@@ -189,7 +195,7 @@ def config_from_args(args):
                            action_limit_tol=args.action_limit_tol,
                            efference_copy=None if args.efference_copy is None else args.efference_copy == "on",
                            action_reperceive=args.action_reperceive,
-                           perception_blur=blur, perception_coarse_blur=coarse,
+                           perception_blur=blur, perception_coarse_blur=coarse, perception_robust_scale=robust,
                            perception_starts=args.perception_starts, perception_candidates=args.perception_candidates,
                            perception_start_separation=args.perception_start_separation,
                            action_goal_inference=args.action_goal_inference, action_goal_tol=args.action_goal_tol,

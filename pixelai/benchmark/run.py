@@ -84,6 +84,12 @@ class BenchmarkConfig:
     (pixels), then with the model's perception_blur (run_perception's coarse_blur; the action's
     re-perception does not use it); as perception_blur, a float or (model, pixels) pairs; None
     (default): DEFAULT_COARSE_BLUR, 2 px for the shaded silhouette and off for the others.
+    perception_robust_scale: the scale c (image intensity units, e.g. 0.1) of each model's Cauchy
+    pixel likelihood in perception (pixelai.robust_likelihood, an extension; pixelai.perceive's
+    robust_scale, method "newton" only; the goal's inference uses it too, the action's
+    re-perception does not); a float for every model or (model, c) pairs, 0: off; None (default):
+    off for every model, the paper's Gaussian. Recorded resolved, as the pairs of the run's models
+    with a scale.
     perception_starts: multi-start perception (pixelai.multi_start, an extension): each perception
     trial starts from its test pose and from perception_starts - 1 more poses, screened from
     perception_candidates poses of the authors' Gaussian (drawn from a stream of the trial seed, the
@@ -134,6 +140,7 @@ class BenchmarkConfig:
     action_reperceive: int | None = None
     perception_blur: float | tuple[tuple[str, float], ...] | None = None
     perception_coarse_blur: float | tuple[tuple[str, float], ...] | None = None
+    perception_robust_scale: float | tuple[tuple[str, float], ...] | None = None
     perception_starts: int | tuple[int, int, int] = 1
     perception_candidates: int = 1000
     perception_start_separation: float = 0.2
@@ -207,9 +214,13 @@ class BenchmarkConfig:
                              f"trial still that long stops); got {self.action_reperceive}")
         if self.noise_streams not in ("trial", "chunk"):
             raise ValueError(f"Expected noise_streams 'trial' or 'chunk'; got {self.noise_streams!r}")
-        object.__setattr__(self, "perception_blur", self._resolve_blur("perception_blur", DEFAULT_PERCEPTION_BLUR))
+        object.__setattr__(self, "perception_blur", self._resolve_per_model("perception_blur", DEFAULT_PERCEPTION_BLUR))
         object.__setattr__(self, "perception_coarse_blur",
-                           self._resolve_blur("perception_coarse_blur", DEFAULT_COARSE_BLUR))
+                           self._resolve_per_model("perception_coarse_blur", DEFAULT_COARSE_BLUR))
+        object.__setattr__(self, "perception_robust_scale",
+                           self._resolve_per_model("perception_robust_scale", {}, unit="intensity"))
+        if self.perception_robust_scale and self.method != "newton":
+            raise ValueError(f"Expected perception_robust_scale only with method 'newton'; got method {self.method!r}")
         if isinstance(self.perception_candidates, bool) or not isinstance(self.perception_candidates, int) \
                 or self.perception_candidates < 1:
             raise ValueError(f"Expected perception_candidates an int >= 1 (poses); got {self.perception_candidates!r}")
@@ -231,23 +242,23 @@ class BenchmarkConfig:
             if len(option) != 3 or option[0] not in self.models:
                 raise ValueError(f"Expected model options (model, key, value) for models {self.models}; got {option}")
 
-    def _resolve_blur(self, name: str, defaults: dict) -> tuple[tuple[str, float], ...]:
-        """A per-model blur setting (a float, (model, pixels) pairs or None for `defaults`) as the
-        pairs of the run's models with a blur."""
+    def _resolve_per_model(self, name: str, defaults: dict, unit: str = "pixels") -> tuple[tuple[str, float], ...]:
+        """A per-model setting in `unit`, 0: off (a float, (model, value) pairs or None for
+        `defaults`), as the pairs of the run's models with a value above 0."""
         blur = getattr(self, name)
         if blur is None:
             pairs = [(m, defaults[m]) for m in self.models if m in defaults]
         elif isinstance(blur, (int, float)) and not isinstance(blur, bool):
             pairs = [(m, blur) for m in self.models]
         elif isinstance(blur, bool) or not isinstance(blur, (tuple, list)):
-            raise ValueError(f"Expected {name} >= 0 (pixels) or (model, pixels) pairs; got {blur!r}")
+            raise ValueError(f"Expected {name} >= 0 ({unit}) or (model, {unit}) pairs; got {blur!r}")
         else:
             pairs = [tuple(pair) for pair in blur]
             if any(len(pair) != 2 or pair[0] not in self.models for pair in pairs):
-                raise ValueError(f"Expected {name} pairs (model, pixels) for models {self.models}; got {blur!r}")
+                raise ValueError(f"Expected {name} pairs (model, {unit}) for models {self.models}; got {blur!r}")
         for _, value in pairs:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"Expected {name} >= 0 (pixels); got {blur!r}")
+                raise ValueError(f"Expected {name} >= 0 ({unit}); got {blur!r}")
         values = dict(pairs)
         return tuple((m, float(values[m])) for m in self.models if values.get(m, 0) > 0)
 
@@ -286,6 +297,10 @@ class BenchmarkConfig:
         """The coarse stage's perception blur (pixels) of one model; 0: no coarse stage."""
         return dict(self.perception_coarse_blur).get(model, 0.0)
 
+    def robust_scale_for(self, model: str) -> float | None:
+        """The scale of one model's Cauchy pixel likelihood in perception; None: the Gaussian."""
+        return dict(self.perception_robust_scale).get(model)
+
     def options_for(self, model: str) -> dict[str, str]:
         """The load_forward_model options of one model."""
         return {key: value for name, key, value in self.model_options if name == model}
@@ -319,8 +334,8 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "action_blur_above": 0.0, "action_limit_tol": 0.0, "efference_copy": False, "action_reperceive": 0,
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": [],
-                  "perception_coarse_blur": [], "perception_starts": 1, "perception_candidates": 1000,
-                  "perception_start_separation": 0.2, "action_goal_inference": 0, "action_goal_tol": 0.05}
+                  "perception_coarse_blur": [], "perception_robust_scale": [], "perception_starts": 1,
+                  "perception_candidates": 1000, "perception_start_separation": 0.2, "action_goal_inference": 0, "action_goal_tol": 0.05}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
@@ -402,8 +417,9 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
         return run_perception(model, images, starts, truth, benchmark_params(name, "perception", level, cfg.method),
                               cfg.perception_steps, early_exit=cfg.early_exit, method=cfg.method,
                               error_blur=cfg.perception_blur_for(name), coarse_blur=cfg.coarse_blur_for(name),
-                              starts=count, candidates=prior_candidates(cfg.perception_candidates,
-                                                                        seed=candidate_seed(cfg)) if count > 1 else None,
+                              robust_scale=cfg.robust_scale_for(name), starts=count,
+                              candidates=prior_candidates(cfg.perception_candidates,
+                                                          seed=candidate_seed(cfg)) if count > 1 else None,
                               separation=cfg.perception_start_separation, device=cfg.device)
 
     goal_mu = None

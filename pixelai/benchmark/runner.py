@@ -31,8 +31,8 @@ def _forward_fill(history: np.ndarray) -> np.ndarray:
 
 def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarray, params: InferenceParams,
                    steps: int, *, early_exit: bool = True, method: str = "gradient", error_blur: float = 0.0,
-                   coarse_blur: float = 0.0, starts: int = 1, candidates: torch.Tensor | None = None,
-                   separation: float = 0.2, device="cpu") -> dict:
+                   coarse_blur: float = 0.0, robust_scale: float | None = None, starts: int = 1,
+                   candidates: torch.Tensor | None = None, separation: float = 0.2, device="cpu") -> dict:
     """images (B, 1, 56, 80), mu0 and q_true (B, 4) rad -> per-trial results and curves.
 
     method: the perception update, "gradient" (the paper) or "newton"; error_blur: the std
@@ -40,6 +40,7 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
     coarse_blur > 0: coarse to fine, each trial first settles with that blur, then from there
     with error_blur (each stage up to `steps`; steps counts both, the curves follow the joined
     path for their first `steps` steps).
+    robust_scale: perceive's Cauchy pixel likelihood (both stages; None: the paper's Gaussian).
     starts > 1: multi-start (pixelai.multi_start): mu0 and the starts - 1 poses of `candidates`
     (C, 4) rad that screen_starts picks (through the first stage's blur, `separation` rad apart)
     are each perceived; every trial keeps the one whose final belief has the lowest visual error
@@ -56,7 +57,7 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
         raise ValueError(f"Expected starts an int >= 1; got {starts!r}")
     if starts == 1:
         return _perceive_once(model, x, m0, q_true, params, steps, early_exit=early_exit, method=method,
-                              error_blur=error_blur, coarse_blur=coarse_blur)
+                              error_blur=error_blur, coarse_blur=coarse_blur, robust_scale=robust_scale)
     if candidates is None:
         raise ValueError(f"Expected candidates (C, 4) rad with starts={starts}; got None")
     batch = len(m0)
@@ -64,9 +65,10 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
                           error_blur=coarse_blur if coarse_blur > 0 else error_blur)
     x_all = x.repeat_interleave(starts, dim=0)
     res = _perceive_once(model, x_all, first.reshape(batch * starts, -1), np.repeat(q_true, starts, axis=0), params,
-                         steps, early_exit=early_exit, method=method, error_blur=error_blur, coarse_blur=coarse_blur)
+                         steps, early_exit=early_exit, method=method, error_blur=error_blur, coarse_blur=coarse_blur,
+                         robust_scale=robust_scale)
     final = torch.as_tensor(res["mu"], dtype=torch.float32, device=device)
-    errors = visual_error(model, x_all, final, error_blur=error_blur).reshape(batch, starts)
+    errors = visual_error(model, x_all, final, error_blur=error_blur, robust_scale=robust_scale).reshape(batch, starts)
     pick = best_start(errors).cpu().numpy()
     kept = np.arange(batch) * starts + pick
     out = {key: res[key][kept] for key in ("mu", "steps", "converged", "failed")}
@@ -77,10 +79,11 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
 
 
 def _perceive_once(model, x: torch.Tensor, m0: torch.Tensor, q_true: np.ndarray, params: InferenceParams,
-                   steps: int, *, early_exit: bool, method: str, error_blur: float, coarse_blur: float) -> dict:
+                   steps: int, *, early_exit: bool, method: str, error_blur: float, coarse_blur: float,
+                   robust_scale: float | None) -> dict:
     """run_perception from one start per trial."""
     res = perceive(model, x, m0, params, steps, history=True, early_exit=early_exit, method=method,
-                   error_blur=coarse_blur if coarse_blur > 0 else error_blur)
+                   error_blur=coarse_blur if coarse_blur > 0 else error_blur, robust_scale=robust_scale)
     mu_hist = res.mu_history.double().cpu().numpy()
     err_hist = res.error_history.double().cpu().numpy()
     out = {"mu": res.mu.double().cpu().numpy(), "steps": res.steps_run.cpu().numpy(),
@@ -88,7 +91,7 @@ def _perceive_once(model, x: torch.Tensor, m0: torch.Tensor, q_true: np.ndarray,
     if coarse_blur > 0:
         start = torch.where(res.failed[:, None], m0, res.mu)  # a failed trial stays failed
         fine = perceive(model, x, start, params, steps, history=True, early_exit=early_exit, method=method,
-                        error_blur=error_blur)
+                        error_blur=error_blur, robust_scale=robust_scale)
         first = out["steps"]
         for b, s in enumerate(first.tolist()):  # the fine stage's path after the coarse one's steps
             mu_hist[s:, b] = fine.mu_history[:steps - s, b].double().cpu().numpy()
