@@ -225,6 +225,17 @@ def git_commit() -> str:
         return "unknown"
 
 
+def uncommitted_changes() -> bool | None:
+    """Whether the checkout's tracked files differ from its commit (None: not a git checkout), so
+    that a result made with uncommitted code says so beside its commit."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                             text=True, timeout=5, cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip()) if out.returncode == 0 else None
+
+
 def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = True,
                  max_rejected: int = MAX_REJECTED) -> dict:
     """Render the dataset; returns a dict of arrays (angles (N, 4) rad, images (N, 56, 80) uint8,

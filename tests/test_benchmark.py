@@ -361,6 +361,22 @@ def test_a_resumed_run_keeps_where_it_began_and_records_each_resume(tmp_path, mo
     assert json.loads((tmp_path / "config.json").read_text())["resumed_commits"] == ["b" * 40]
 
 
+def test_a_run_made_with_uncommitted_code_says_so(tmp_path, monkeypatch):
+    from pixelai.benchmark import run as run_module
+    from pixelai.benchmark.report import markdown
+
+    monkeypatch.setattr(run_module, "git_commit", lambda: "d" * 40)
+    monkeypatch.setattr(run_module, "uncommitted_changes", lambda: True)
+    run_module._record_provenance(tmp_path, BenchmarkConfig(), 1, computes=True)
+    prov = json.loads((tmp_path / "config.json").read_text())
+    assert prov["uncommitted_changes"] is True
+    assert "commit `dddddddddddd` with uncommitted changes," in markdown({"provenance": prov, "results": {}})
+    monkeypatch.setattr(run_module, "uncommitted_changes", lambda: False)
+    run_module._record_provenance(tmp_path, BenchmarkConfig(), 1, computes=True)
+    prov = json.loads((tmp_path / "config.json").read_text())
+    assert prov["uncommitted_changes"] is True and prov["resumes"][0]["uncommitted_changes"] is False
+
+
 def test_a_refused_resume_names_the_settings_that_differ(tmp_path):
     from pixelai.benchmark.run import _check_config, _record_provenance
 

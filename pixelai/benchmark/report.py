@@ -56,7 +56,8 @@ def markdown(summary: dict) -> str:
     lines = ["# PixelAI benchmark", ""]
     prov = summary["provenance"]
     resumed = "".join(f", resumed at `{c[:12]}`" for c in prov.get("resumed_commits", []))
-    lines += [f"commit `{prov['commit'][:12]}`{resumed}, seed {prov['seed']}, {prov['machine']}, "
+    dirty = " with uncommitted changes" if prov.get("uncommitted_changes") else ""
+    lines += [f"commit `{prov['commit'][:12]}`{dirty}{resumed}, seed {prov['seed']}, {prov['machine']}, "
               f"{prov['cpu_count']} CPUs, torch {prov['torch']}", ""]
     reduced = _reduced(prov["config"])
     if reduced:

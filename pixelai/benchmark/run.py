@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..atomic_io import atomic_path, atomic_text
-from ..data import git_commit
+from ..data import git_commit, uncommitted_changes
 from ..inference_params import LEVELS, nonnegative, nonnegative_int
 from ..multi_start import prior_candidates
 from ..registry import load_forward_model
@@ -325,7 +325,8 @@ def _atomic_npz(path: Path, **arrays) -> None:
 
 
 def _provenance(cfg: BenchmarkConfig) -> dict:
-    return {"config": cfg.to_json(), "seed": cfg.trials.seed, "commit": git_commit(), "machine": platform.platform(),
+    return {"config": cfg.to_json(), "seed": cfg.trials.seed, "commit": git_commit(),
+            "uncommitted_changes": uncommitted_changes(), "machine": platform.platform(),
             "processor": platform.processor(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
@@ -373,7 +374,8 @@ def _record_provenance(out: Path, cfg: BenchmarkConfig, workers: int, computes: 
         if not computes:
             return
         recorded = json.loads(path.read_text())
-        resume = {k: provenance[k] for k in ("commit", "machine", "torch", "torch_threads", "cuda", "workers")}
+        resume = {k: provenance[k] for k in ("commit", "uncommitted_changes", "machine", "torch", "torch_threads",
+                                             "cuda", "workers")}
         resumed = recorded.get("resumed_commits", [])
         if resume["commit"] != recorded.get("commit", resume["commit"]) and resume["commit"] not in resumed:
             resumed = [*resumed, resume["commit"]]
