@@ -21,13 +21,16 @@ With --world it also renders the simulated NAO's own view at each final belief (
 and at the truth, and scores them by the same objective: where the world's view at the end
 scores well above its view at the truth (the camera noise alone), the camera tells the two poses
 apart, and the wrong minimum is the model's rendering, not an ambiguity of the view (which no
-forward model could resolve).
+forward model could resolve). It also draws, per level, gross_errors_L<level>.png beside the JSON:
+for each such core its observation, the model's image at the truth and at one gross trial's end,
+and the world's view there.
 Prints a table and writes the figures as JSON (default: beside trials.csv).
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 from pathlib import Path
@@ -38,7 +41,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pixelai import load_forward_model  # noqa: E402
-from pixelai.atomic_io import atomic_text  # noqa: E402
+from pixelai.atomic_io import atomic_path, atomic_text  # noqa: E402
+from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
 from pixelai.image_blur import GaussianBlur  # noqa: E402
 from pixelai.perception import sensory_form  # noqa: E402
@@ -67,18 +71,53 @@ def _objective(e: torch.Tensor, blur: float, robust_scale: float | None) -> torc
     return (e.flatten(1) ** 2).sum(dim=1)
 
 
-def world_objective(images: torch.Tensor, mu: np.ndarray, blur: float, robust_scale: float | None = None) -> np.ndarray:
-    """|B (x - world(mu))|^2 (N,) (Cauchy with robust_scale, as perception_objective): the simulated
-    NAO's noise-free view at each mu (N, n) rad, clipped to the joint limits, against the
-    observations images (N, 1, H, W)."""
-    from pixelai.constants import JOINT_LIMITS, JOINT_NAMES
+def world_views(mu: np.ndarray) -> np.ndarray:
+    """(N, 1, 56, 80) float32: the simulated NAO's noise-free view at each mu (N, n) rad, clipped to
+    the joint limits."""
+    from pixelai.constants import JOINT_LIMITS
     from renderers.nao_world import NaoWorld
 
     lower, upper = np.array([JOINT_LIMITS[name] for name in JOINT_NAMES], dtype=np.float64).T
     with NaoWorld(noise_std=0.0) as world:
-        views = np.array([world.reset(np.clip(q, lower, upper)) for q in np.asarray(mu, dtype=np.float64)])
+        return np.array([world.reset(np.clip(q, lower, upper)) for q in np.asarray(mu, dtype=np.float64)],
+                        dtype=np.float32)
+
+
+def world_objective(images: torch.Tensor, views: np.ndarray, blur: float, robust_scale: float | None = None) -> np.ndarray:
+    """|B (x - view)|^2 (N,) (Cauchy with robust_scale, as perception_objective) of world_views
+    (N, 1, H, W) against the observations images (N, 1, H, W)."""
     return _objective(images - torch.as_tensor(views, dtype=images.dtype).reshape(images.shape), blur,
                       robust_scale).numpy()
+
+
+def plot_cores(path: Path, rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> None:
+    """A PNG, one row per core: (label, observation, the model at the truth, the model at the end,
+    the world at the end), each (H, W) in [0, 1], and the observation's misfit at the truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    titles = ("observation", "model at the truth", "model at the end", "world at the end",
+              "observation - model at the truth")
+    fig, axes = plt.subplots(len(rows), 5, figsize=(12.5, 1.9 * len(rows)), squeeze=False)
+    for r, (label, *images) in enumerate(rows):
+        for k, image in enumerate([*images, images[0] - images[1]]):
+            ax = axes[r, k]
+            ax.imshow(image, cmap="gray" if k < 4 else "bwr", vmin=0 if k < 4 else -1, vmax=1)
+            ax.set_xticks([]), ax.set_yticks([])
+            if r == 0:
+                ax.set_title(titles[k], fontsize=9)
+        axes[r, 0].set_ylabel(label, fontsize=8)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=70)
+    plt.close(fig)
+    from PIL import Image
+
+    buffer.seek(0)
+    with atomic_path(path, suffix=".tmp.png") as tmp:  # 64 colours: a small file for the docs
+        Image.open(buffer).convert("RGB").quantize(64).save(tmp, optimize=True)
 
 
 def classify(f_end: np.ndarray, f_truth: np.ndarray) -> np.ndarray:
@@ -159,8 +198,11 @@ def main(argv=None) -> int:
         f_end = perception_objective(model, images, torch.as_tensor(mu, dtype=dtype), blur, robust).numpy()
         f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur, robust).numpy()
         kind = classify(f_end, f_truth)
-        f_world = world_objective(images, mu, blur, robust) if args.world else None
-        f_world_truth = world_objective(images, truth, blur, robust) if args.world else None
+        f_world = f_world_truth = None
+        if args.world:
+            views_end = world_views(mu)
+            f_world = world_objective(images, views_end, blur, robust)
+            f_world_truth = world_objective(images, world_views(truth), blur, robust)
         per_core = {}
         for c in np.unique(core):
             sel = core == c
@@ -173,6 +215,16 @@ def main(argv=None) -> int:
                 entry["objective_world_end"] = float(np.median(f_world[sel]))
                 entry["objective_world_truth"] = float(f_world_truth[sel][0])
             per_core[int(c)] = entry
+        if args.world and len(core):
+            first = [int(np.flatnonzero(core == c)[0]) for c in per_core]
+            with torch.no_grad():
+                at_truth = model(torch.as_tensor(truth[first], dtype=dtype)).numpy()
+                at_end = model(torch.as_tensor(mu[first], dtype=dtype)).numpy()
+            rows = [(f"core {c}, {e['trials']} trial{'s' * (e['trials'] != 1)}", images[i, 0].numpy(), at_truth[k, 0],
+                     at_end[k, 0], views_end[i, 0]) for k, (i, (c, e)) in enumerate(zip(first, per_core.items()))]
+            plot = (args.out or args.results / "gross_errors.json").with_name(f"gross_errors_L{level}.png")
+            plot_cores(plot, rows)
+            print(f"wrote {plot}")
         report["levels"][level] = {"trials": n, "gross": int(len(core)),
                                    "model_minimum": int((kind == "model minimum").sum()),
                                    "search_failure": int((kind == "search failure").sum()), "cores": per_core}

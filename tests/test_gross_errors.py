@@ -79,5 +79,6 @@ def test_a_run_directory_end_to_end(gross_errors, tmp_path):
     core = json.loads((tmp_path / "gross_errors.json").read_text())["levels"]["1"]["cores"]["0"]
     # the world's view at the truth differs from the observation by the camera noise alone; 15 deg off it is another view
     assert core["objective_world_truth"] < 0.05 * core["objective_world_end"]
+    assert (tmp_path / "gross_errors_L1.png").stat().st_size > 1000
     with pytest.raises(SystemExit):
         gross_errors.main(["--results", str(tmp_path / "missing")])
