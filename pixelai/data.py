@@ -225,11 +225,16 @@ def git_commit() -> str:
         return "unknown"
 
 
+CODE_PATHS = ("pixelai", "renderers", "urdf", "experiments", "pyproject.toml")
+"""What makes a result, for uncommitted_changes (documentation edits do not count)."""
+
+
 def uncommitted_changes() -> bool | None:
-    """Whether the checkout's tracked files differ from its commit (None: not a git checkout), so
-    that a result made with uncommitted code says so beside its commit."""
+    """Whether the checkout's tracked code (CODE_PATHS) differs from its commit (None: not a git
+    checkout), so that a result made with uncommitted code says so beside its commit."""
     try:
-        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                              *(f":(top){path}" for path in CODE_PATHS)], capture_output=True,
                              text=True, timeout=5, cwd=Path(__file__).resolve().parent)
     except (OSError, subprocess.SubprocessError):
         return None
