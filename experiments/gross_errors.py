@@ -83,11 +83,16 @@ def world_views(mu: np.ndarray) -> np.ndarray:
                         dtype=np.float32)
 
 
-def world_objective(images: torch.Tensor, views: np.ndarray, blur: float, robust_scale: float | None = None) -> np.ndarray:
-    """|B (x - view)|^2 (N,) (Cauchy with robust_scale, as perception_objective) of world_views
-    (N, 1, H, W) against the observations images (N, 1, H, W)."""
-    return _objective(images - torch.as_tensor(views, dtype=images.dtype).reshape(images.shape), blur,
-                      robust_scale).numpy()
+def world_objective(model, images: torch.Tensor, views: np.ndarray, blur: float,
+                    robust_scale: float | None = None) -> np.ndarray:
+    """(N,) perception_objective's score with the world's views (N, 1, H, W), world_views, in the
+    model's place: each view against the observation images (N, 1, H, W), both mapped into the
+    model's sensory form (a fused model's channels)."""
+    _, observe = sensory_form(model)
+    views = torch.as_tensor(views, dtype=images.dtype).reshape(images.shape)
+    with torch.no_grad():
+        x, v = (images, views) if observe is None else (observe(images), observe(views))
+        return _objective(x - v, blur, robust_scale).numpy()
 
 
 def plot_cores(path: Path, rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> None:
@@ -201,8 +206,8 @@ def main(argv=None) -> int:
         f_world = f_world_truth = None
         if args.world:
             views_end = world_views(mu)
-            f_world = world_objective(images, views_end, blur, robust)
-            f_world_truth = world_objective(images, world_views(truth), blur, robust)
+            f_world = world_objective(model, images, views_end, blur, robust)
+            f_world_truth = world_objective(model, images, world_views(truth), blur, robust)
         per_core = {}
         for c in np.unique(core):
             sel = core == c

@@ -230,10 +230,11 @@ CODE_PATHS = ("pixelai", "renderers", "urdf", "experiments", "pyproject.toml")
 
 
 def uncommitted_changes() -> bool | None:
-    """Whether the checkout's tracked code (CODE_PATHS) differs from its commit (None: not a git
-    checkout), so that a result made with uncommitted code says so beside its commit."""
+    """Whether the checkout's code (CODE_PATHS: changed tracked files or new ones git does not
+    ignore) differs from its commit (None: not a git checkout), so that a result made with
+    uncommitted code says so beside its commit."""
     try:
-        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=normal", "--",
                               *(f":(top){path}" for path in CODE_PATHS)], capture_output=True,
                              text=True, timeout=5, cwd=Path(__file__).resolve().parent)
     except (OSError, subprocess.SubprocessError):

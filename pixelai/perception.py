@@ -221,7 +221,8 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
         pixelai.robust_likelihood instead of the paper's Gaussian (an extension; None: off;
         newton only): each Newton step weighs the pixels of the (blurred) error by
         1 / (1 + e^2 / c^2) at the current belief and accepts a step only if it lowers the Cauchy
-        free energy, so pixels the model cannot fit (|e| >> c) stop pulling the belief.
+        free energy, so pixels the model cannot fit (|e| >> c) stop pulling the belief (for a
+        model with a likelihood, e is its channels' error).
     A single trial (B = 1) that diverges raises DivergenceError; in a batch the trial is marked
     failed (mu NaN) and the others go on.
     """

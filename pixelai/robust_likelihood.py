@@ -9,10 +9,15 @@ The Cauchy (Student-t, one degree of freedom) likelihood of scale c,
 
 is quadratic for |e_k| << c, where it equals the paper's, and grows only logarithmically beyond
 it: a pixel's pull, dF/de_k = w_k e_k with w_k = 1 / (1 + e_k^2 / c^2), fades for residuals
-well above c. Perception's Newton update minimises it by iteratively reweighted least squares:
-each step is the Gauss-Newton step of the squared error with the pixels weighed by w at the
-current belief, the step that lowers F_g to second order (Holland & Welsch, 1977). In predictive
-coding terms w_k is a per-pixel precision, re-estimated from the pixel's own prediction error.
+well above c. Perception's Newton update minimises it by iteratively reweighted least squares
+(Holland & Welsch, 1977): each step is the Gauss-Newton step of the squared error with the pixels
+weighed by w at the current belief. That minimises a quadratic bound on the linearised Cauchy
+cost, so it is a descent step (J^T W e is the cost's gradient), and its fixed points are the
+cost's stationary points. In predictive-coding terms w_k is a per-pixel precision, re-estimated
+from the pixel's own prediction error.
+
+For a fused model (pixelai.FusedModel) the error is that of the likelihood's channels, sqrt(p_k)
+B_k (x - g_k): member k's pixels meet the scale c / sqrt(p_k) in its own intensity units.
 """
 
 from __future__ import annotations
@@ -21,13 +26,18 @@ import math
 
 import torch
 
+MIN_SCALE = 1e-4
+"""The smallest scale accepted: far below any image's noise, and well above where (e / c)^2
+overflows in float32."""
+
 
 def check_robust_scale(scale) -> float | None:
-    """`scale` as a float > 0, or None (off); raises ValueError for anything else."""
+    """`scale` as a float >= MIN_SCALE, or None (off); raises ValueError for anything else."""
     if scale is None:
         return None
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
-        raise ValueError(f"Expected robust_scale > 0 (image intensity units, e.g. 0.1) or None (off); got {scale!r}")
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale >= MIN_SCALE):
+        raise ValueError(f"Expected robust_scale >= {MIN_SCALE} (image intensity units, e.g. 0.3) or None (off); "
+                         f"got {scale!r}")
     return float(scale)
 
 

@@ -249,6 +249,24 @@ def test_robust_scale_is_off_by_default_validated_and_reaches_perception():
     gauss = run_perception(model, images, truth + 0.1, truth, params, 200, method="newton")
     assert np.allclose(res["mu"], direct.mu.double().numpy())
     assert np.abs(res["mu"] - gauss["mu"]).max() > 1e-3
+    assert np.abs(res["mu"] - truth).max() < np.abs(gauss["mu"] - truth).max()
+    coarse = run_perception(model, images, truth + 0.1, truth, params, 200, method="newton", robust_scale=0.05,
+                            coarse_blur=1.0)
+    first = perceive(model, torch.tensor(images), torch.tensor(truth + 0.1, dtype=torch.float32), params, 200,
+                     early_exit=True, method="newton", robust_scale=0.05, error_blur=1.0)
+    fine = perceive(model, torch.tensor(images), first.mu, params, 200, early_exit=True, method="newton",
+                    robust_scale=0.05)
+    assert np.allclose(coarse["mu"], fine.mu.double().numpy())
+    candidates = torch.tensor([[0.3, 0.3], [-0.3, -0.3], [0.3, -0.3]], dtype=torch.float32)
+    multi = run_perception(model, images, truth + 0.1, truth, params, 200, method="newton", robust_scale=0.05,
+                           starts=2, candidates=candidates, separation=0.05)
+    from pixelai.multi_start import visual_error
+
+    kept = visual_error(model, torch.tensor(images), torch.tensor(multi["mu"], dtype=torch.float32),
+                        robust_scale=0.05)
+    single = visual_error(model, torch.tensor(images), torch.tensor(res["mu"], dtype=torch.float32),
+                          robust_scale=0.05)
+    assert (kept <= single + 1e-7).all()  # the trial's own start is among the two, kept by the Cauchy cost
 
 
 def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command_line():
@@ -375,6 +393,14 @@ def test_a_run_made_with_uncommitted_code_says_so(tmp_path, monkeypatch):
     run_module._record_provenance(tmp_path, BenchmarkConfig(), 1, computes=True)
     prov = json.loads((tmp_path / "config.json").read_text())
     assert prov["uncommitted_changes"] is True and prov["resumes"][0]["uncommitted_changes"] is False
+    # a run recorded before the flag: unknown where it began; a resume with uncommitted code shows in the header
+    old = {k: v for k, v in prov.items() if k not in ("uncommitted_changes", "resumes")}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    monkeypatch.setattr(run_module, "uncommitted_changes", lambda: True)
+    run_module._record_provenance(tmp_path, BenchmarkConfig(), 1, computes=True)
+    prov = json.loads((tmp_path / "config.json").read_text())
+    assert prov["uncommitted_changes"] is None and prov["resumes"][0]["uncommitted_changes"] is True
+    assert "commit `dddddddddddd`, resumed with uncommitted changes," in markdown({"provenance": prov, "results": {}})
 
 
 def test_a_refused_resume_names_the_settings_that_differ(tmp_path):
@@ -415,8 +441,9 @@ def test_runs_recorded_before_a_setting_existed_resume(tmp_path):
     old = cfg.to_json()
     for key in ("action_ridge", "action_trust_window", "action_blur", "action_blur_when_still", "action_blur_above",
                 "action_limit_tol", "efference_copy", "action_reperceive", "noise_streams", "action_patience",
-                "action_stall_window", "action_stall_tol", "perception_blur", "perception_starts",
-                "perception_candidates", "perception_start_separation", "action_goal_inference", "action_goal_tol"):
+                "action_stall_window", "action_stall_tol", "perception_blur", "perception_coarse_blur",
+                "perception_robust_scale", "perception_starts", "perception_candidates", "perception_start_separation",
+                "action_goal_inference", "action_goal_tol"):
         del old[key]
     (tmp_path / "config.json").write_text(json.dumps({"config": old}))
     _check_config(tmp_path, cfg)  # the run had the settings' original values

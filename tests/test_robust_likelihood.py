@@ -33,13 +33,13 @@ def test_cost_is_the_gaussian_for_small_errors_and_its_gradient_is_the_weighted_
     torch.testing.assert_close(w, torch.tensor([1.0, 0.5, 1 / 101]))
 
 
-@pytest.mark.parametrize("bad", [0, -0.1, math.nan, math.inf, True, "0.1"])
+@pytest.mark.parametrize("bad", [0, -0.1, 1e-20, math.nan, math.inf, True, "0.1"])
 def test_bad_scales_are_refused(bad):
-    with pytest.raises(ValueError, match="Expected robust_scale > 0"):
+    with pytest.raises(ValueError, match="Expected robust_scale >= 0.0001"):
         check_robust_scale(bad)
     model = LinearModel()
     x = model(torch.zeros(1, 2, dtype=torch.float64))
-    with pytest.raises(ValueError, match="Expected robust_scale > 0"):
+    with pytest.raises(ValueError, match="Expected robust_scale >= 0.0001"):
         perceive(model, x, torch.zeros(1, 2, dtype=torch.float64), PARAMS, 5, method="newton", robust_scale=bad)
 
 

@@ -82,8 +82,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--perception-robust-scale", nargs="+", default=None, metavar="C|MODEL=C",
                     help="perception's Cauchy pixel likelihood (an extension, pixelai.robust_likelihood; --method "
                          "newton): pixels whose prediction error is well above C (image intensity, e.g. 0.1) stop "
-                         "pulling the belief; one value for every model or MODEL=C pairs (0: off; default: off, "
-                         "the paper's Gaussian)")
+                         "pulling the belief (a fusion: of its weighted channels); one value for every model or "
+                         "MODEL=C pairs (0: off; default: off, the paper's Gaussian)")
     ap.add_argument("--perception-starts", type=per_level_count, default=1, metavar="K",
                     help="multi-start perception (an extension, pixelai.multi_start): each trial also starts from "
                          "K - 1 poses screened from --perception-candidates poses of the authors' Gaussian, and "

@@ -57,6 +57,8 @@ def markdown(summary: dict) -> str:
     prov = summary["provenance"]
     resumed = "".join(f", resumed at `{c[:12]}`" for c in prov.get("resumed_commits", []))
     dirty = " with uncommitted changes" if prov.get("uncommitted_changes") else ""
+    if not dirty and any(r.get("uncommitted_changes") for r in prov.get("resumes", [])):
+        dirty = ", resumed with uncommitted changes"
     lines += [f"commit `{prov['commit'][:12]}`{dirty}{resumed}, seed {prov['seed']}, {prov['machine']}, "
               f"{prov['cpu_count']} CPUs, torch {prov['torch']}", ""]
     reduced = _reduced(prov["config"])

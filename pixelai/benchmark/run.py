@@ -26,6 +26,7 @@ import torch
 
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit, uncommitted_changes
+from ..robust_likelihood import check_robust_scale
 from ..inference_params import LEVELS, nonnegative, nonnegative_int
 from ..multi_start import prior_candidates
 from ..registry import load_forward_model
@@ -88,8 +89,9 @@ class BenchmarkConfig:
     pixel likelihood in perception (pixelai.robust_likelihood, an extension; pixelai.perceive's
     robust_scale, method "newton" only; the goal's inference uses it too, the action's
     re-perception does not); a float for every model or (model, c) pairs, 0: off; None (default):
-    off for every model, the paper's Gaussian. Recorded resolved, as the pairs of the run's models
-    with a scale.
+    off for every model, the paper's Gaussian (for a fusion, c meets its likelihood's weighted
+    channels: pixelai.robust_likelihood). Recorded resolved, as the pairs of the run's models with
+    a scale.
     perception_starts: multi-start perception (pixelai.multi_start, an extension): each perception
     trial starts from its test pose and from perception_starts - 1 more poses, screened from
     perception_candidates poses of the authors' Gaussian (drawn from a stream of the trial seed, the
@@ -219,6 +221,8 @@ class BenchmarkConfig:
                            self._resolve_per_model("perception_coarse_blur", DEFAULT_COARSE_BLUR))
         object.__setattr__(self, "perception_robust_scale",
                            self._resolve_per_model("perception_robust_scale", {}, unit="intensity"))
+        for _, scale in self.perception_robust_scale:
+            check_robust_scale(scale)
         if self.perception_robust_scale and self.method != "newton":
             raise ValueError(f"Expected perception_robust_scale only with method 'newton'; got method {self.method!r}")
         if isinstance(self.perception_candidates, bool) or not isinstance(self.perception_candidates, int) \
@@ -379,7 +383,7 @@ def _record_provenance(out: Path, cfg: BenchmarkConfig, workers: int, computes: 
         resumed = recorded.get("resumed_commits", [])
         if resume["commit"] != recorded.get("commit", resume["commit"]) and resume["commit"] not in resumed:
             resumed = [*resumed, resume["commit"]]
-        provenance = {**provenance, **recorded, "config": provenance["config"],
+        provenance = {**provenance, "uncommitted_changes": None, **recorded, "config": provenance["config"],
                       "resumes": [*recorded.get("resumes", []), resume]}  # what it recorded where it began wins
         if resumed:
             provenance["resumed_commits"] = resumed
