@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.benchmark.metrics import PAPER_TABLE2  # noqa: E402
+from pixelai.benchmark.run import ADDED_SETTINGS  # noqa: E402
 from pixelai.benchmark.trials import ADDED_TRIAL_SETTINGS  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 
@@ -33,6 +34,7 @@ ACTION_ONLY = ("action_steps", "jacobian_tol", "efference_copy", "noise_streams"
 
 def _setting(config: dict) -> dict:
     """The configuration a comparison over seeds must hold fixed: all that perception reads."""
+    config = {**ADDED_SETTINGS, **config}  # a run recorded before a setting existed had its original value
     setting = {k: v for k, v in config.items()
                if k not in ("models", "tasks", "levels", *ACTION_ONLY) and not k.startswith("action_")}
     trials = {**ADDED_TRIAL_SETTINGS, **config["trials"]}

@@ -915,7 +915,10 @@ def test_perception_over_seeds_known_answer(monkeypatch, tmp_path):
     assert json.loads((tmp_path / "seeds.json").read_text()) == report
     acting = write_run("d", 3, [2.0] * 4, action_steps=300, efference_copy=False, action_patience=10)
     assert main(["--results", a, acting, "--levels", "1"])["levels"]["1"]["mean"]["LElbowRoll"] == 3.0
+    newer = write_run("e", 4, [2.0] * 4, perception_robust_scale=[])  # recorded after the setting existed
+    assert main(["--results", a, newer, "--levels", "1"])["levels"]["1"]["mean"]["LElbowRoll"] == 3.0
+    robust = write_run("f", 5, [2.0] * 4, perception_robust_scale=[["decoder", 0.3]])
     other = write_run("c", 2, [0.0] * 4, blur=0.0)
-    for bad in ([a, other], [a, a], [a, str(tmp_path / "none")], [a, b, "--levels", "2"]):
+    for bad in ([a, other], [a, robust], [a, a], [a, str(tmp_path / "none")], [a, b, "--levels", "2"]):
         with pytest.raises(SystemExit):  # another setting, the same seed twice, no run, no such level
             main(["--results", *bad])
