@@ -7,7 +7,8 @@
 Reads both runs' per-trial results (trials.csv, matched by level and trial) and prints, per level
 and run: the success rate (every joint within 2 deg of the goal), the number of failures, of
 failures that end with a joint more than --far deg from the goal, of trials that ran every step,
-and the steps run in all; for the pair, the trials that succeed in both and in one only. Where a
+and the steps run in all, and its failures per goal core (the cores with failures, most first);
+for the pair, the trials that succeed in both and in one only. Where a
 run's chunks hold each trial's action ridge per step (`action_ridge`), also the trials whose
 ridge rose above its start. Writes the figures as JSON (default: beside the second trials.csv).
 """
@@ -29,14 +30,16 @@ from pixelai.benchmark.run import load_results  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 
 
-def load_action(path: Path, model: str, level: int) -> dict[int, tuple[float, bool, int]]:
-    """trial -> (largest joint error to the goal (deg), success, steps) of one model's action level."""
+def load_action(path: Path, model: str, level: int) -> dict[int, tuple[float, bool, int, int]]:
+    """trial -> (largest joint error to the goal (deg), success, steps, goal core) of one model's
+    action level."""
     out = {}
     with open(path, newline="") as f:
         for row in csv.DictReader(f):
             if row["model"] == model and row["task"] == "action" and int(row["level"]) == level:
                 err = max(abs(float(row[f"q_{j}"]) - float(row[f"true_{j}"])) for j in JOINT_NAMES)
-                out[int(row["trial"])] = (float(np.degrees(err)), row["success"] == "1", int(row["steps"]))
+                out[int(row["trial"])] = (float(np.degrees(err)), row["success"] == "1", int(row["steps"]),
+                                          int(row["core"]))
     return out
 
 
@@ -45,9 +48,12 @@ def run_figures(trials: dict, far: float, max_steps: int) -> dict:
     err = np.array([t[0] for t in trials.values()])
     ok = np.array([t[1] for t in trials.values()])
     steps = np.array([t[2] for t in trials.values()])
+    cores, counts = np.unique([t[3] for t in trials.values() if not t[1]], return_counts=True)
+    order = np.lexsort((cores, -counts))  # most failures first, then by core
     return {"trials": int(len(ok)), "success_rate": round(float(ok.mean()), 4), "failures": int((~ok).sum()),
             f"failures_beyond_{far:g}deg": int((~ok & (err > far)).sum()),
-            "ran_every_step": int((steps >= max_steps).sum()), "steps": int(steps.sum())}
+            "ran_every_step": int((steps >= max_steps).sum()), "steps": int(steps.sum()),
+            "failures_per_core": {str(int(cores[i])): int(counts[i]) for i in order}}
 
 
 def ridge_rose(results: Path, model: str, level: int) -> int | None:

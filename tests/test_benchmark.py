@@ -809,10 +809,13 @@ def test_action_runs_compare_known_answer(monkeypatch):
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
     from action_runs_compare import run_figures
 
-    # (largest joint error deg, success, steps): a success, a near failure, a far one that ran every step
-    out = run_figures({0: (0.5, True, 100), 1: (3.0, False, 200), 2: (60.0, False, 1500)}, 45.0, 1500)
-    assert out == {"trials": 3, "success_rate": 0.3333, "failures": 2, "failures_beyond_45deg": 1,
-                   "ran_every_step": 1, "steps": 1800}
+    # (largest joint error deg, success, steps, goal core): a success, a near failure, a far one that ran
+    # every step, and another failure at the far one's core
+    out = run_figures({0: (0.5, True, 100, 7), 1: (3.0, False, 200, 9), 2: (60.0, False, 1500, 3),
+                       3: (4.0, False, 300, 3)}, 45.0, 1500)
+    assert out == {"trials": 4, "success_rate": 0.25, "failures": 3, "failures_beyond_45deg": 1,
+                   "ran_every_step": 1, "steps": 2100, "failures_per_core": {"3": 2, "9": 1}}
+    assert list(out["failures_per_core"]) == ["3", "9"]  # most failures first
 
 
 def test_action_failure_landscape_known_answer(monkeypatch):
