@@ -81,7 +81,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "default: shaded=2, the others off)")
     ap.add_argument("--perception-robust-scale", nargs="+", default=None, metavar="C|MODEL=C",
                     help="perception's Cauchy pixel likelihood (an extension, pixelai.robust_likelihood; --method "
-                         "newton): pixels whose prediction error is well above C (image intensity, e.g. 0.1) stop "
+                         "newton): pixels whose prediction error is well above C (image intensity, e.g. 0.3) stop "
                          "pulling the belief (a fusion: of its weighted channels); one value for every model or "
                          "MODEL=C pairs (0: off; default: off, the paper's Gaussian)")
     ap.add_argument("--perception-starts", type=per_level_count, default=1, metavar="K",

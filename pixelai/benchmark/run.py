@@ -85,7 +85,7 @@ class BenchmarkConfig:
     (pixels), then with the model's perception_blur (run_perception's coarse_blur; the action's
     re-perception does not use it); as perception_blur, a float or (model, pixels) pairs; None
     (default): DEFAULT_COARSE_BLUR, 2 px for the shaded silhouette and off for the others.
-    perception_robust_scale: the scale c (image intensity units, e.g. 0.1) of each model's Cauchy
+    perception_robust_scale: the scale c (image intensity units, e.g. 0.3) of each model's Cauchy
     pixel likelihood in perception (pixelai.robust_likelihood, an extension; pixelai.perceive's
     robust_scale, method "newton" only; the goal's inference uses it too, the action's
     re-perception does not); a float for every model or (model, c) pairs, 0: off; None (default):
@@ -249,20 +249,20 @@ class BenchmarkConfig:
     def _resolve_per_model(self, name: str, defaults: dict, unit: str = "pixels") -> tuple[tuple[str, float], ...]:
         """A per-model setting in `unit`, 0: off (a float, (model, value) pairs or None for
         `defaults`), as the pairs of the run's models with a value above 0."""
-        blur = getattr(self, name)
-        if blur is None:
+        setting = getattr(self, name)
+        if setting is None:
             pairs = [(m, defaults[m]) for m in self.models if m in defaults]
-        elif isinstance(blur, (int, float)) and not isinstance(blur, bool):
-            pairs = [(m, blur) for m in self.models]
-        elif isinstance(blur, bool) or not isinstance(blur, (tuple, list)):
-            raise ValueError(f"Expected {name} >= 0 ({unit}) or (model, {unit}) pairs; got {blur!r}")
+        elif isinstance(setting, (int, float)) and not isinstance(setting, bool):
+            pairs = [(m, setting) for m in self.models]
+        elif isinstance(setting, bool) or not isinstance(setting, (tuple, list)):
+            raise ValueError(f"Expected {name} >= 0 ({unit}) or (model, {unit}) pairs; got {setting!r}")
         else:
-            pairs = [tuple(pair) for pair in blur]
+            pairs = [tuple(pair) for pair in setting]
             if any(len(pair) != 2 or pair[0] not in self.models for pair in pairs):
-                raise ValueError(f"Expected {name} pairs (model, {unit}) for models {self.models}; got {blur!r}")
+                raise ValueError(f"Expected {name} pairs (model, {unit}) for models {self.models}; got {setting!r}")
         for _, value in pairs:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"Expected {name} >= 0 ({unit}); got {blur!r}")
+                raise ValueError(f"Expected {name} >= 0 ({unit}); got {setting!r}")
         values = dict(pairs)
         return tuple((m, float(values[m])) for m in self.models if values.get(m, 0) > 0)
 
@@ -340,7 +340,8 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": [],
                   "perception_coarse_blur": [], "perception_robust_scale": [], "perception_starts": 1,
-                  "perception_candidates": 1000, "perception_start_separation": 0.2, "action_goal_inference": 0, "action_goal_tol": 0.05}
+                  "perception_candidates": 1000, "perception_start_separation": 0.2, "action_goal_inference": 0,
+                  "action_goal_tol": 0.05}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
 
