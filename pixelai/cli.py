@@ -62,7 +62,8 @@ def _train(args) -> int:
     cfg = TrainConfig(lr=args.lr, lr_decay=args.lr_decay, lr_decay_every=args.lr_decay_every,
                       batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
-                      dropout=args.dropout, width=args.width, fixed_point_weight=args.fixed_point_weight,
+                      dropout=args.dropout, width=args.width, fourier_bands=args.fourier_bands,
+                      fixed_point_weight=args.fixed_point_weight,
                       fixed_point_blur=args.fixed_point_blur, fixed_point_scale_deg=args.fixed_point_scale,
                       fixed_point_batch=args.fixed_point_batch,
                       fixed_point_steps=args.fixed_point_steps, coverage_weight_power=args.coverage_weight_power,
@@ -167,6 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hidden layers' size factor of the ConvDecoder (1: the released network; with --init, "
                         "the checkpoint's or a multiple of it, which starts from the checkpoint widened to the "
                         "same function; default: %(default)s)")
+    t.add_argument("--fourier-bands", type=int, default=0,
+                   help="K > 0 feeds the first layer sin(2^k pi x) and cos(2^k pi x), k < K, of each normalised "
+                        "joint x beside it (an extension; with --init of a decoder without them, they are added "
+                        "with zero weights, the same function; 0: the released network; default: %(default)s)")
     t.add_argument("--fixed-point-weight", type=float, default=0.0,
                    help="weight of the penalty on the shift of perception's fixed point from the true pose "
                         "(pixelai/fixed_point_loss.py) added to the MSE; 0: the paper's MSE alone (default: %(default)s)")

@@ -18,6 +18,7 @@ ARCHITECTURE_VERSION = 1
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "decoder_sim.pt"
 # The shipped checkpoints by width: 1 is the released architecture, 2 the same trained wider.
 SHIPPED_CHECKPOINTS = {1: SHIPPED_CHECKPOINT, 2: SHIPPED_CHECKPOINT.with_name("decoder_sim_w2.pt")}
+MAX_FOURIER_BANDS = 12  # 2^11 pi: periods far below a degree over any joint's range
 
 # Keys of the authors' released state_dict, in the order of this module's layers.
 _REFERENCE_KEYS = ("ff_layers.0", "ff_layers.2", "conv_layers.0", "conv_layers.2", "conv_layers.4",
@@ -33,10 +34,15 @@ class ConvDecoder(ForwardModel):
     joint_min, joint_max: per-joint range (rad), shape (n,); the input is min-max normalised to
     [-1, 1] inside the module, so gradients are with respect to radians.
     `input_scale` (n,) = 2 / (max - min) is d(normalised input)/d(radians).
+    fourier_bands: K > 0 (an extension; 0 is the released network) feeds the first linear layer,
+    beside each normalised joint x, sin(2^k pi x) and cos(2^k pi x) for k < K (Fourier features:
+    a ReLU network fits functions that change fast with its few inputs, such as an edge crossing a
+    pixel, more easily from them); `with_fourier_bands` adds them to a trained decoder.
     forward(mu): (B, n) rad -> (B, 1, 56, 80) in [0, 1].
     """
 
-    def __init__(self, joint_min, joint_max, *, joint_names=JOINT_NAMES, dropout: float = 0.15, width: int = 1):
+    def __init__(self, joint_min, joint_max, *, joint_names=JOINT_NAMES, dropout: float = 0.15, width: int = 1,
+                 fourier_bands: int = 0):
         super().__init__()
         jmin = torch.as_tensor(np.asarray(joint_min, dtype=np.float64), dtype=torch.float32)
         jmax = torch.as_tensor(np.asarray(joint_max, dtype=np.float64), dtype=torch.float32)
@@ -49,14 +55,19 @@ class ConvDecoder(ForwardModel):
             raise ValueError(f"Expected dropout in [0, 1); got {dropout}")
         if isinstance(width, bool) or not isinstance(width, int) or width < 1:
             raise ValueError(f"Expected width an int >= 1; got {width!r}")
+        if (isinstance(fourier_bands, bool) or not isinstance(fourier_bands, int)
+                or not 0 <= fourier_bands <= MAX_FOURIER_BANDS):
+            raise ValueError(f"Expected fourier_bands an int in [0, {MAX_FOURIER_BANDS}]; got {fourier_bands!r}")
         self.width = width
+        self.fourier_bands = fourier_bands
         self.grid = (16 * width, 7, 10)  # the feature map the linear layers reshape to
         c, wide = 16 * width, 64 * width
         self.joint_names = tuple(joint_names)
         self.register_buffer("joint_min", jmin)
         self.register_buffer("joint_max", jmax)
         self.register_buffer("input_scale", 2.0 / (jmax - jmin))
-        self.ff_layers = nn.Sequential(nn.Linear(n, 512 * width), nn.ReLU(), nn.Linear(512 * width, c * 70), nn.ReLU())
+        self.ff_layers = nn.Sequential(nn.Linear(n * (1 + 2 * fourier_bands), 512 * width), nn.ReLU(),
+                                       nn.Linear(512 * width, c * 70), nn.ReLU())
         self.conv_layers = nn.Sequential(
             nn.ConvTranspose2d(c, wide, 4, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(wide, wide, 3, stride=1, padding=1), nn.ReLU(),
@@ -71,9 +82,43 @@ class ConvDecoder(ForwardModel):
         """Radians (B, n) -> the network's input in [-1, 1] over the training range."""
         return (mu - self.joint_min.to(mu.dtype)) * self.input_scale.to(mu.dtype) - 1.0
 
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised joints (B, n) -> the first linear layer's input (B, n (1 + 2K)):
+        [x, sin(pi x), cos(pi x), sin(2 pi x), cos(2 pi x), ...], each block (B, n)."""
+        if not self.fourier_bands:
+            return x
+        blocks = [x]
+        for k in range(self.fourier_bands):
+            blocks += [torch.sin(2.0 ** k * math.pi * x), torch.cos(2.0 ** k * math.pi * x)]
+        return torch.cat(blocks, dim=1)
+
+    def _feature_tangents(self, x: torch.Tensor) -> torch.Tensor:
+        """d features / d mu (B, n, n (1 + 2K)): row j is the derivative along joint j (radians)."""
+        scale = self.input_scale.to(x.dtype).expand_as(x)
+        blocks = [scale]
+        for k in range(self.fourier_bands):
+            freq = 2.0 ** k * math.pi
+            blocks += [freq * torch.cos(freq * x) * scale, -freq * torch.sin(freq * x) * scale]
+        return torch.cat([torch.diag_embed(block) for block in blocks], dim=2)
+
+    def with_fourier_bands(self, bands: int) -> "ConvDecoder":
+        """A copy with `bands` Fourier bands whose new input weights are zero: the same function,
+        which training can then refine. Only from a decoder without them."""
+        if self.fourier_bands:
+            raise ValueError(f"Expected a decoder without Fourier bands; got one with {self.fourier_bands}")
+        out = ConvDecoder(self.joint_min.cpu().numpy(), self.joint_max.cpu().numpy(), joint_names=self.joint_names,
+                          dropout=self.conv_layers[8].p, width=self.width, fourier_bands=bands).to(self.joint_min.dtype)
+        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
+        first = state["ff_layers.0.weight"]
+        extra = first.new_zeros(first.shape[0], out.ff_layers[0].in_features - first.shape[1])
+        state["ff_layers.0.weight"] = torch.cat([first, extra], dim=1)
+        out.load_state_dict(state)
+        out.metadata = dict(self.metadata)
+        return out.to(self.joint_min.device).train(self.training)
+
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
         x = self.normalize(mu).to(self.joint_min.dtype)
-        h = self.ff_layers(x).view(-1, *self.grid)
+        h = self.ff_layers(self.features(x)).view(-1, *self.grid)
         return self.conv_layers(h).to(mu.dtype)
 
     def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -92,8 +137,9 @@ class ConvDecoder(ForwardModel):
         mu = self.check_mu(mu)
         b, n = mu.shape
         with torch.no_grad():
-            h = self.normalize(mu).to(self.joint_min.dtype)
-            t = torch.diag_embed(self.input_scale.expand(b, n)).reshape(b * n, n)  # rows: (trial, joint)
+            x = self.normalize(mu).to(self.joint_min.dtype)
+            h = self.features(x)
+            t = self._feature_tangents(x).reshape(b * n, -1)  # rows: (trial, joint)
 
             def chain(factor):  # d h' = factor * d h, factor (B, ...) shared by a trial's n tangents
                 return (t.view(b, n, *factor.shape[1:]) * factor[:, None]).view_as(t)
@@ -138,7 +184,8 @@ class ConvDecoder(ForwardModel):
         if not (math.isfinite(noise) and noise >= 0):
             raise ValueError(f"Expected noise >= 0; got {noise!r}")
         wide = ConvDecoder(self.joint_min.cpu().numpy(), self.joint_max.cpu().numpy(), joint_names=self.joint_names,
-                           dropout=self.conv_layers[8].p, width=self.width * factor).to(self.joint_min.dtype)
+                           dropout=self.conv_layers[8].p, width=self.width * factor,
+                           fourier_bands=self.fourier_bands).to(self.joint_min.dtype)
         gen = torch.Generator().manual_seed(seed)
 
         def copies(t, dim):  # unit i becomes units i * factor ... i * factor + factor - 1
@@ -175,7 +222,8 @@ class ConvDecoder(ForwardModel):
         meta = {**self.metadata, **metadata}
         meta.update(architecture=ARCHITECTURE, version=ARCHITECTURE_VERSION, joint_names=list(self.joint_names),
                     joint_min=self.joint_min.tolist(), joint_max=self.joint_max.tolist(),
-                    image_shape=list(IMAGE_SHAPE), dropout=float(self.conv_layers[8].p), width=self.width)
+                    image_shape=list(IMAGE_SHAPE), dropout=float(self.conv_layers[8].p), width=self.width,
+                    fourier_bands=self.fourier_bands)
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
         atomic_torch_save({"metadata": meta, "state_dict": state}, path)
         return path
@@ -198,7 +246,8 @@ class ConvDecoder(ForwardModel):
         if tuple(meta.get("image_shape", ())) != IMAGE_SHAPE:
             raise ValueError(f"Expected image shape {IMAGE_SHAPE} in {path}; got {meta.get('image_shape')}")
         model = cls(meta["joint_min"], meta["joint_max"], joint_names=tuple(meta["joint_names"]),
-                    dropout=meta.get("dropout", 0.15), width=int(meta.get("width", 1)))
+                    dropout=meta.get("dropout", 0.15), width=int(meta.get("width", 1)),
+                    fourier_bands=int(meta.get("fourier_bands", 0)))
         _load_state(model, blob["state_dict"], str(path))
         model.metadata = dict(meta)
         return model.eval()

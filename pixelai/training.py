@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from .atomic_io import atomic_figure, atomic_text
-from .conv_decoder import ConvDecoder, atomic_torch_save
+from .conv_decoder import MAX_FOURIER_BANDS, ConvDecoder, atomic_torch_save
 from .data import load_datasets
 from .fixed_point_loss import fixed_point_penalty, fixed_point_shift, settled_shift
 from .image_blur import GaussianBlur
@@ -53,6 +53,7 @@ class TrainConfig:
     threads: int | None = None
     dropout: float = 0.15
     width: int = 1
+    fourier_bands: int = 0
     fixed_point_weight: float = 0.0
     fixed_point_blur: float = 2.0
     fixed_point_scale_deg: float = 5.0
@@ -73,6 +74,9 @@ class TrainConfig:
             raise ValueError(f"Expected dropout in [0, 1); got {self.dropout}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 1:
             raise ValueError(f"Expected width an int >= 1 (ConvDecoder); got {self.width!r}")
+        bands = self.fourier_bands
+        if isinstance(bands, bool) or not isinstance(bands, int) or not 0 <= bands <= MAX_FOURIER_BANDS:
+            raise ValueError(f"Expected fourier_bands an int in [0, {MAX_FOURIER_BANDS}] (ConvDecoder); got {bands!r}")
         for name, low, unit in (("fixed_point_weight", 0.0, ""), ("fixed_point_blur", 0.0, " (pixels)"),
                                 ("coverage_weight_power", 0.0, ""), ("loss_blur_weight", 0.0, "")):
             value = getattr(self, name)
@@ -97,7 +101,7 @@ RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on
 
 
 def _run_identity(config: dict) -> dict:
-    config = {"dropout": 0.15, "width": 1, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
+    config = {"dropout": 0.15, "width": 1, "fourier_bands": 0, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
               "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "fixed_point_steps": 0,
               "coverage_weight_power": 0.0,
               "loss_blur_weight": 0.0, "loss_blur": 2.0, **config}  # states written before these were settings
@@ -249,7 +253,9 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     one (concatenated in that order, then split). Returns the summary. `max_seconds` stops cleanly early
     (resumable). `init`: a ConvDecoder checkpoint to start from (fine-tuning; its joint
     normalisation is kept) instead of a fresh seeded initialisation; one of a smaller width whose
-    multiple cfg.width is starts widened (ConvDecoder.widened), computing the same function."""
+    multiple cfg.width is starts widened (ConvDecoder.widened), and one without Fourier bands given
+    cfg.fourier_bands > 0 starts with them added (ConvDecoder.with_fourier_bands), either way
+    computing the same function."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
@@ -267,7 +273,8 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
     torch.manual_seed(cfg.seed)
     if init is None:
         jmin, jmax = angles[train_idx].min(0).values, angles[train_idx].max(0).values
-        model = ConvDecoder(jmin.numpy(), jmax.numpy(), dropout=cfg.dropout, width=cfg.width).to(device)
+        model = ConvDecoder(jmin.numpy(), jmax.numpy(), dropout=cfg.dropout, width=cfg.width,
+                            fourier_bands=cfg.fourier_bands).to(device)
     else:
         model = ConvDecoder.from_checkpoint(init)
         if cfg.width % model.width:
@@ -275,6 +282,11 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
                              f"got width {cfg.width} (pass --width {model.width} or a multiple)")
         if cfg.width != model.width:  # the same function in a wider network, the copies told apart by noise
             model = model.widened(cfg.width // model.width, noise=WIDEN_NOISE, seed=cfg.seed)
+        if cfg.fourier_bands != model.fourier_bands:
+            if model.fourier_bands:
+                raise ValueError(f"Expected fourier_bands {model.fourier_bands} as in the init checkpoint {init}; "
+                                 f"got {cfg.fourier_bands} (a decoder's bands can be added, not changed)")
+            model = model.with_fourier_bands(cfg.fourier_bands)  # the same function; the new weights start at zero
         model = model.to(device)
         model.conv_layers[8].p = cfg.dropout
     model = model.to(memory_format=TRAIN_MEMORY_FORMAT)

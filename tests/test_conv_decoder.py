@@ -146,6 +146,47 @@ def test_widened_decoder_computes_the_same_function():
             m.widened(**bad)
 
 
+def test_fourier_bands(tmp_path):
+    """Fourier features: the first layer's input, an exact Jacobian through them, added to a trained
+    decoder as the same function, kept by checkpoints and by widening; bad values refused."""
+    import torch.autograd.forward_ad as fwAD
+
+    torch.manual_seed(5)
+    m = ConvDecoder(JMIN, JMAX).double().eval()
+    mu = torch.tensor([[0.54, 0.0, 0.13, -0.70], [0.3, 0.2, -0.2, -0.9]], dtype=torch.float64)
+    f = m.with_fourier_bands(3).double().eval()
+    assert f.fourier_bands == 3 and f.ff_layers[0].in_features == 4 * 7
+    x = f.normalize(mu)
+    feats = f.features(x)
+    assert torch.equal(feats[:, :4], x) and torch.allclose(feats[:, 4 * 5:4 * 6], torch.sin(4 * torch.pi * x))
+    torch.testing.assert_close(f(mu), m(mu), rtol=0, atol=0)  # the new weights are zero
+    torch.testing.assert_close(f.jacobian(mu)[1], m.jacobian(mu)[1], rtol=0, atol=0)
+    with torch.no_grad():
+        f.ff_layers[0].weight[:, 4:].normal_(0, 0.3)
+    assert not torch.allclose(f(mu), m(mu), atol=1e-3)  # the bands now change the image
+    g, jac = f.jacobian(mu)
+    torch.testing.assert_close(g, f(mu).flatten(1), rtol=0, atol=1e-14)
+    for j in range(4):
+        with fwAD.dual_level():
+            tangent = torch.zeros_like(mu)
+            tangent[:, j] = 1
+            _, dual = fwAD.unpack_dual(f(fwAD.make_dual(mu, tangent)))
+        torch.testing.assert_close(jac[..., j], dual.flatten(1), rtol=1e-10, atol=1e-12)
+    back = ConvDecoder.from_checkpoint(f.float().save(tmp_path / "fourier.pt"))
+    assert back.fourier_bands == 3 and torch.equal(back(mu.float()), f(mu.float()))
+    assert ConvDecoder.from_checkpoint(m.float().save(tmp_path / "plain.pt")).fourier_bands == 0
+    wide = f.double().widened(2)
+    assert wide.fourier_bands == 3
+    torch.testing.assert_close(wide.eval()(mu), f.double()(mu), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="another architecture"):
+        _load_state(ConvDecoder(JMIN, JMAX), f.state_dict(), "a state with Fourier bands")
+    with pytest.raises(ValueError, match="without Fourier bands"):
+        f.with_fourier_bands(2)
+    for bands in (-1, 13, 1.0, True):
+        with pytest.raises(ValueError, match="fourier_bands"):
+            ConvDecoder(JMIN, JMAX, fourier_bands=bands)
+
+
 def test_bad_checkpoints(tmp_path):
     m = ConvDecoder(JMIN, JMAX)
     path = m.save(tmp_path / "d.pt")

@@ -117,6 +117,31 @@ def test_width_setting(dataset, tmp_path):
               show_progress=False, init=wide / "best.pt")
 
 
+def test_fourier_bands_setting(dataset, tmp_path):
+    for bands in (-1, 13, True):
+        with pytest.raises(ValueError, match="fourier_bands"):
+            TrainConfig(fourier_bands=bands)
+    short = {**CFG, "max_steps": 10, "eval_every": 10}
+    plain = tmp_path / "plain"
+    train(dataset, plain, TrainConfig(**short), show_progress=False)
+    tuned = tmp_path / "tuned"  # bands added to a decoder without them: it starts as the same function
+    summary = train(dataset, tuned, TrainConfig(**{**short, "fourier_bands": 2, "max_steps": 1, "eval_every": 1,
+                                                   "lr": 1e-12}), show_progress=False, init=plain / "best.pt")
+    before = ConvDecoder.from_checkpoint(plain / "best.pt")
+    after = ConvDecoder.from_checkpoint(tuned / "best.pt")
+    assert after.fourier_bands == 2 and after.metadata["fourier_bands"] == 2 and summary["steps"] == 1
+    mu = torch.rand(6, 4) * 2 - 1
+    torch.testing.assert_close(after(mu), before(mu), rtol=0, atol=1e-5)
+    fresh = tmp_path / "fresh"
+    train(dataset, fresh, TrainConfig(**{**short, "fourier_bands": 2}), show_progress=False)
+    assert ConvDecoder.from_checkpoint(fresh / "best.pt").fourier_bands == 2
+    with pytest.raises(ValueError, match="can be added, not changed"):
+        train(dataset, tmp_path / "changed", TrainConfig(**{**short, "fourier_bands": 3}), show_progress=False,
+              init=fresh / "best.pt")
+    with pytest.raises(ValueError, match="same config"):  # a run's bands are part of what resumes
+        train(dataset, fresh, TrainConfig(**{**short, "fourier_bands": 1}), show_progress=False)
+
+
 def _resaved(dataset, path, **config):
     """The toy dataset saved again with other provenance settings."""
     from pixelai.data import load_dataset
