@@ -63,6 +63,7 @@ def _train(args) -> int:
                       batch_size=args.batch_size, test_fraction=args.test_fraction, max_steps=args.max_steps,
                       eval_every=args.eval_every, patience=args.patience, seed=args.seed, threads=args.threads,
                       dropout=args.dropout, width=args.width, fourier_bands=args.fourier_bands,
+                      fourier_lr_factor=args.fourier_lr_factor,
                       fixed_point_weight=args.fixed_point_weight,
                       fixed_point_blur=args.fixed_point_blur, fixed_point_scale_deg=args.fixed_point_scale,
                       fixed_point_batch=args.fixed_point_batch,
@@ -169,9 +170,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "the checkpoint's or a multiple of it, which starts from the checkpoint widened to the "
                         "same function; default: %(default)s)")
     t.add_argument("--fourier-bands", type=int, default=0,
-                   help="K > 0 feeds the first layer sin(2^k pi x) and cos(2^k pi x), k < K, of each normalised "
-                        "joint x beside it (an extension; with --init of a decoder without them, they are added "
+                   help="K > 0 adds to the first layer a linear map of sin(2^k pi x) and cos(2^k pi x), k < K, of "
+                        "each normalised joint x (an extension; with --init of a decoder without them, they are added "
                         "with zero weights, the same function; 0: the released network; default: %(default)s)")
+    t.add_argument("--fourier-lr-factor", type=float, default=1.0,
+                   help="the Fourier bands' learning rate over --lr (Adam moves a weight by about the learning "
+                        "rate a step, so zero-initialised bands added to a trained decoder at a fine-tuning rate "
+                        "stay near zero; default: %(default)s)")
     t.add_argument("--fixed-point-weight", type=float, default=0.0,
                    help="weight of the penalty on the shift of perception's fixed point from the true pose "
                         "(pixelai/fixed_point_loss.py) added to the MSE; 0: the paper's MSE alone (default: %(default)s)")

@@ -34,10 +34,11 @@ class ConvDecoder(ForwardModel):
     joint_min, joint_max: per-joint range (rad), shape (n,); the input is min-max normalised to
     [-1, 1] inside the module, so gradients are with respect to radians.
     `input_scale` (n,) = 2 / (max - min) is d(normalised input)/d(radians).
-    fourier_bands: K > 0 (an extension; 0 is the released network) feeds the first linear layer,
-    beside each normalised joint x, sin(2^k pi x) and cos(2^k pi x) for k < K (Fourier features:
-    a ReLU network fits functions that change fast with its few inputs, such as an edge crossing a
-    pixel, more easily from them); `with_fourier_bands` adds them to a trained decoder.
+    fourier_bands: K > 0 (an extension; 0 is the released network) adds to the first linear
+    layer's output a bias-free linear map (`fourier`) of sin(2^k pi x) and cos(2^k pi x), k < K, of
+    each normalised joint x (Fourier features: a ReLU network fits functions that change fast with
+    its few inputs, such as an edge crossing a pixel, more easily from them);
+    `with_fourier_bands` adds them to a trained decoder.
     forward(mu): (B, n) rad -> (B, 1, 56, 80) in [0, 1].
     """
 
@@ -66,8 +67,8 @@ class ConvDecoder(ForwardModel):
         self.register_buffer("joint_min", jmin)
         self.register_buffer("joint_max", jmax)
         self.register_buffer("input_scale", 2.0 / (jmax - jmin))
-        self.ff_layers = nn.Sequential(nn.Linear(n * (1 + 2 * fourier_bands), 512 * width), nn.ReLU(),
-                                       nn.Linear(512 * width, c * 70), nn.ReLU())
+        self.ff_layers = nn.Sequential(nn.Linear(n, 512 * width), nn.ReLU(), nn.Linear(512 * width, c * 70), nn.ReLU())
+        self.fourier = nn.Linear(2 * fourier_bands * n, 512 * width, bias=False) if fourier_bands else None
         self.conv_layers = nn.Sequential(
             nn.ConvTranspose2d(c, wide, 4, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(wide, wide, 3, stride=1, padding=1), nn.ReLU(),
@@ -82,43 +83,43 @@ class ConvDecoder(ForwardModel):
         """Radians (B, n) -> the network's input in [-1, 1] over the training range."""
         return (mu - self.joint_min.to(mu.dtype)) * self.input_scale.to(mu.dtype) - 1.0
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised joints (B, n) -> the first linear layer's input (B, n (1 + 2K)):
-        [x, sin(pi x), cos(pi x), sin(2 pi x), cos(2 pi x), ...], each block (B, n)."""
-        if not self.fourier_bands:
-            return x
-        blocks = [x]
+    def fourier_features(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised joints (B, n) -> (B, 2 K n): [sin(pi x), cos(pi x), sin(2 pi x), cos(2 pi x), ...],
+        each block (B, n)."""
+        blocks = []
         for k in range(self.fourier_bands):
             blocks += [torch.sin(2.0 ** k * math.pi * x), torch.cos(2.0 ** k * math.pi * x)]
         return torch.cat(blocks, dim=1)
 
-    def _feature_tangents(self, x: torch.Tensor) -> torch.Tensor:
-        """d features / d mu (B, n, n (1 + 2K)): row j is the derivative along joint j (radians)."""
+    def _fourier_tangents(self, x: torch.Tensor) -> torch.Tensor:
+        """d fourier_features / d mu (B, n, 2 K n): row j is the derivative along joint j (radians)."""
         scale = self.input_scale.to(x.dtype).expand_as(x)
-        blocks = [scale]
+        blocks = []
         for k in range(self.fourier_bands):
             freq = 2.0 ** k * math.pi
             blocks += [freq * torch.cos(freq * x) * scale, -freq * torch.sin(freq * x) * scale]
         return torch.cat([torch.diag_embed(block) for block in blocks], dim=2)
 
+    def _first_layer(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.ff_layers[0](x)
+        return h if self.fourier is None else h + self.fourier(self.fourier_features(x))
+
     def with_fourier_bands(self, bands: int) -> "ConvDecoder":
-        """A copy with `bands` Fourier bands whose new input weights are zero: the same function,
-        which training can then refine. Only from a decoder without them."""
+        """A copy with `bands` Fourier bands whose weights are zero: the same function, which
+        training can then refine. Only from a decoder without them."""
         if self.fourier_bands:
             raise ValueError(f"Expected a decoder without Fourier bands; got one with {self.fourier_bands}")
         out = ConvDecoder(self.joint_min.cpu().numpy(), self.joint_max.cpu().numpy(), joint_names=self.joint_names,
                           dropout=self.conv_layers[8].p, width=self.width, fourier_bands=bands).to(self.joint_min.dtype)
-        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        first = state["ff_layers.0.weight"]
-        extra = first.new_zeros(first.shape[0], out.ff_layers[0].in_features - first.shape[1])
-        state["ff_layers.0.weight"] = torch.cat([first, extra], dim=1)
-        out.load_state_dict(state)
+        out.load_state_dict({k: v.detach().cpu() for k, v in self.state_dict().items()}, strict=False)
+        if bands:
+            nn.init.zeros_(out.fourier.weight)
         out.metadata = dict(self.metadata)
         return out.to(self.joint_min.device).train(self.training)
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
         x = self.normalize(mu).to(self.joint_min.dtype)
-        h = self.ff_layers(self.features(x)).view(-1, *self.grid)
+        h = self.ff_layers[1:](self._first_layer(x)).view(-1, *self.grid)
         return self.conv_layers(h).to(mu.dtype)
 
     def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -138,13 +139,15 @@ class ConvDecoder(ForwardModel):
         b, n = mu.shape
         with torch.no_grad():
             x = self.normalize(mu).to(self.joint_min.dtype)
-            h = self.features(x)
-            t = self._feature_tangents(x).reshape(b * n, -1)  # rows: (trial, joint)
+            t = torch.diag_embed(self.input_scale.expand(b, n)).reshape(b * n, n)  # rows: (trial, joint)
+            h, t = self._first_layer(x), nn.functional.linear(t, self.ff_layers[0].weight)
+            if self.fourier is not None:
+                t = t + nn.functional.linear(self._fourier_tangents(x).reshape(b * n, -1), self.fourier.weight)
 
             def chain(factor):  # d h' = factor * d h, factor (B, ...) shared by a trial's n tangents
                 return (t.view(b, n, *factor.shape[1:]) * factor[:, None]).view_as(t)
 
-            for layer in (*self.ff_layers, None, *self.conv_layers):
+            for layer in (*self.ff_layers[1:], None, *self.conv_layers):
                 if layer is None:
                     h, t = (v.view(-1, *self.grid).contiguous(memory_format=torch.channels_last) for v in (h, t))
                 elif isinstance(layer, nn.Linear):
@@ -212,6 +215,8 @@ class ConvDecoder(ForwardModel):
                     w = jitter(w)
                 b.weight.copy_(w)
                 b.bias.copy_(bias)
+            if self.fourier is not None:  # more incoming weights of the first layer's units
+                wide.fourier.weight.copy_(jitter(copies(self.fourier.weight.detach().cpu(), 0)))
         wide.metadata = dict(self.metadata)
         return wide.to(self.joint_min.device).train(self.training)
 

@@ -54,6 +54,7 @@ class TrainConfig:
     dropout: float = 0.15
     width: int = 1
     fourier_bands: int = 0
+    fourier_lr_factor: float = 1.0
     fixed_point_weight: float = 0.0
     fixed_point_blur: float = 2.0
     fixed_point_scale_deg: float = 5.0
@@ -77,6 +78,8 @@ class TrainConfig:
         bands = self.fourier_bands
         if isinstance(bands, bool) or not isinstance(bands, int) or not 0 <= bands <= MAX_FOURIER_BANDS:
             raise ValueError(f"Expected fourier_bands an int in [0, {MAX_FOURIER_BANDS}] (ConvDecoder); got {bands!r}")
+        if not (math.isfinite(self.fourier_lr_factor) and self.fourier_lr_factor > 0):
+            raise ValueError(f"Expected a finite fourier_lr_factor > 0; got {self.fourier_lr_factor!r}")
         for name, low, unit in (("fixed_point_weight", 0.0, ""), ("fixed_point_blur", 0.0, " (pixels)"),
                                 ("coverage_weight_power", 0.0, ""), ("loss_blur_weight", 0.0, "")):
             value = getattr(self, name)
@@ -101,7 +104,7 @@ RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on
 
 
 def _run_identity(config: dict) -> dict:
-    config = {"dropout": 0.15, "width": 1, "fourier_bands": 0, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
+    config = {"dropout": 0.15, "width": 1, "fourier_bands": 0, "fourier_lr_factor": 1.0, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
               "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "fixed_point_steps": 0,
               "coverage_weight_power": 0.0,
               "loss_blur_weight": 0.0, "loss_blur": 2.0, **config}  # states written before these were settings
@@ -291,7 +294,10 @@ def train(dataset_path, out_dir, cfg: TrainConfig = TrainConfig(), *, device=Non
         model.conv_layers[8].p = cfg.dropout
     model = model.to(memory_format=TRAIN_MEMORY_FORMAT)
     init = None if init is None else str(init)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    fourier = [] if model.fourier is None else list(model.fourier.parameters())
+    rest = [p for p in model.parameters() if all(p is not q for q in fourier)]
+    groups = [{"params": rest}] + ([{"params": fourier, "lr": cfg.lr * cfg.fourier_lr_factor}] if fourier else [])
+    opt = torch.optim.Adam(groups, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     step, best, best_step, best_mse, elapsed = 0, float("inf"), 0, float("inf"), 0.0

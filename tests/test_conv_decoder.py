@@ -155,14 +155,16 @@ def test_fourier_bands(tmp_path):
     m = ConvDecoder(JMIN, JMAX).double().eval()
     mu = torch.tensor([[0.54, 0.0, 0.13, -0.70], [0.3, 0.2, -0.2, -0.9]], dtype=torch.float64)
     f = m.with_fourier_bands(3).double().eval()
-    assert f.fourier_bands == 3 and f.ff_layers[0].in_features == 4 * 7
+    assert f.fourier_bands == 3 and f.fourier.weight.shape == (512, 4 * 6) and m.fourier is None
+    assert set(f.state_dict()) - set(m.state_dict()) == {"fourier.weight"}  # the released layers as they were
     x = f.normalize(mu)
-    feats = f.features(x)
-    assert torch.equal(feats[:, :4], x) and torch.allclose(feats[:, 4 * 5:4 * 6], torch.sin(4 * torch.pi * x))
+    feats = f.fourier_features(x)
+    assert torch.allclose(feats[:, 4 * 4:4 * 5], torch.sin(4 * torch.pi * x))
+    assert torch.allclose(feats[:, 4 * 5:], torch.cos(4 * torch.pi * x))
     torch.testing.assert_close(f(mu), m(mu), rtol=0, atol=0)  # the new weights are zero
     torch.testing.assert_close(f.jacobian(mu)[1], m.jacobian(mu)[1], rtol=0, atol=0)
     with torch.no_grad():
-        f.ff_layers[0].weight[:, 4:].normal_(0, 0.3)
+        f.fourier.weight.normal_(0, 0.3)
     assert not torch.allclose(f(mu), m(mu), atol=1e-3)  # the bands now change the image
     g, jac = f.jacobian(mu)
     torch.testing.assert_close(g, f(mu).flatten(1), rtol=0, atol=1e-14)
@@ -178,8 +180,10 @@ def test_fourier_bands(tmp_path):
     wide = f.double().widened(2)
     assert wide.fourier_bands == 3
     torch.testing.assert_close(wide.eval()(mu), f.double()(mu), rtol=0, atol=1e-12)
-    with pytest.raises(ValueError, match="another architecture"):
+    with pytest.raises(ValueError, match="unexpected"):
         _load_state(ConvDecoder(JMIN, JMAX), f.state_dict(), "a state with Fourier bands")
+    with pytest.raises(ValueError, match="another architecture"):
+        _load_state(ConvDecoder(JMIN, JMAX, fourier_bands=2), f.state_dict(), "a state of 3 bands")
     with pytest.raises(ValueError, match="without Fourier bands"):
         f.with_fourier_bands(2)
     for bands in (-1, 13, 1.0, True):

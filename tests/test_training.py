@@ -121,6 +121,9 @@ def test_fourier_bands_setting(dataset, tmp_path):
     for bands in (-1, 13, True):
         with pytest.raises(ValueError, match="fourier_bands"):
             TrainConfig(fourier_bands=bands)
+    for factor in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="fourier_lr_factor"):
+            TrainConfig(fourier_lr_factor=factor)
     short = {**CFG, "max_steps": 10, "eval_every": 10}
     plain = tmp_path / "plain"
     train(dataset, plain, TrainConfig(**short), show_progress=False)
@@ -132,6 +135,13 @@ def test_fourier_bands_setting(dataset, tmp_path):
     assert after.fourier_bands == 2 and after.metadata["fourier_bands"] == 2 and summary["steps"] == 1
     mu = torch.rand(6, 4) * 2 - 1
     torch.testing.assert_close(after(mu), before(mu), rtol=0, atol=1e-5)
+    fast = tmp_path / "fast"  # their own learning rate: at 1000x, one step moves them, the rest hardly
+    train(dataset, fast, TrainConfig(**{**short, "fourier_bands": 2, "max_steps": 1, "eval_every": 1,
+                                        "lr": 1e-7, "fourier_lr_factor": 1e3}), show_progress=False,
+          init=plain / "best.pt")
+    moved = ConvDecoder.from_checkpoint(fast / "best.pt")
+    assert 0.5e-4 < moved.fourier.weight.abs().max() < 2e-4  # Adam's first step: about the learning rate
+    assert (moved.ff_layers[0].weight - before.ff_layers[0].weight).abs().max() < 2e-7
     fresh = tmp_path / "fresh"
     train(dataset, fresh, TrainConfig(**{**short, "fourier_bands": 2}), show_progress=False)
     assert ConvDecoder.from_checkpoint(fresh / "best.pt").fourier_bands == 2
