@@ -104,7 +104,8 @@ RESUME_MAY_CHANGE = ("max_steps", "threads")  # a resumed run may go further, on
 
 
 def _run_identity(config: dict) -> dict:
-    config = {"dropout": 0.15, "width": 1, "fourier_bands": 0, "fourier_lr_factor": 1.0, "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
+    config = {"dropout": 0.15, "width": 1, "fourier_bands": 0, "fourier_lr_factor": 1.0,
+              "fixed_point_weight": 0.0, "fixed_point_blur": 2.0,
               "fixed_point_scale_deg": 5.0, "fixed_point_batch": 50, "fixed_point_steps": 0,
               "coverage_weight_power": 0.0,
               "loss_blur_weight": 0.0, "loss_blur": 2.0, **config}  # states written before these were settings
