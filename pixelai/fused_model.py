@@ -24,6 +24,7 @@ import torch
 from .forward_model import ForwardModel
 from .free_energy import jacobian_forward
 from .image_blur import GaussianBlur
+from .model_members import check_members, load_members, member_floats, member_names, split_member_options
 
 DEFAULT_MEMBERS = ("decoder", "silhouette")
 DEFAULT_PRECISIONS = (1.0, 0.1)
@@ -39,19 +40,6 @@ DEFAULT_ADAPT = True
 set it lowers the mean MAE at levels 1 and 2 (docs/fusion.md)."""
 DEFAULT_DECODER_OPTIONS = {"width": "2"}
 """The default members' decoder, unless decoder options are given: the wider shipped one."""
-
-
-def _floats(values, name: str, count: int) -> tuple[float, ...]:
-    """A sequence of floats, or a comma-separated string of them (a command-line option)."""
-    if isinstance(values, str):
-        values = [v for v in values.split(",") if v.strip()]
-    try:
-        out = tuple(float(v) for v in values)
-    except (TypeError, ValueError):
-        raise ValueError(f"Expected {name} as {count} numbers (a sequence or 'a,b,...'); got {values!r}") from None
-    if len(out) != count:
-        raise ValueError(f"Expected {name} with one value per member ({count}); got {len(out)}: {out}")
-    return out
 
 
 class FusedLikelihood(torch.nn.Module):
@@ -125,16 +113,9 @@ class FusedModel(ForwardModel):
     def __init__(self, members: Sequence[ForwardModel], *, precisions: Sequence[float], blurs: Sequence[float],
                  adapt_precisions: bool = False):
         super().__init__()
-        members = list(members)
-        if not members or not all(isinstance(m, ForwardModel) for m in members):
-            raise ValueError(f"Expected one or more pixelai.ForwardModel members; got "
-                             f"{[type(m).__name__ for m in members]}")
-        for m in members[1:]:
-            if tuple(m.joint_names) != tuple(members[0].joint_names) or tuple(m.image_shape) != tuple(members[0].image_shape):
-                raise ValueError(f"Expected members of one joint_names and image_shape; got {tuple(members[0].joint_names)}, "
-                                 f"{tuple(members[0].image_shape)} and {tuple(m.joint_names)}, {tuple(m.image_shape)}")
-        precisions = _floats(precisions, "precisions", len(members))
-        blurs = _floats(blurs, "blurs", len(members))
+        members = check_members(members)
+        precisions = member_floats(precisions, "precisions", len(members))
+        blurs = member_floats(blurs, "blurs", len(members))
         if not all(math.isfinite(p) and p > 0 for p in precisions):
             raise ValueError(f"Expected precisions > 0; got {precisions}")
         if not all(math.isfinite(b) and b >= 0 for b in blurs):
@@ -174,26 +155,9 @@ def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=No
     tells apart members of one name), e.g. {"decoder.path": "runs/x/best.pt"} or, with members
     "decoder,decoder", {"1.path": "runs/x/best.pt"}; the default members' decoder without any is
     the wider shipped one (DEFAULT_DECODER_OPTIONS)."""
-    from .registry import load_forward_model
-
-    names = [m.strip() for m in members.split(",")] if isinstance(members, str) else list(members)
-    if not names or any(not n or n == "fusion" for n in names):
-        raise ValueError(f"Expected members as forward model names other than 'fusion'; got {members!r}")
-    per_member: list[dict] = [{} for _ in names]
-    for key, value in member_options.items():
-        member, dot, option = key.partition(".")
-        if member.isdigit() and int(member) < len(names):
-            index = int(member)
-        elif names.count(member) == 1:
-            index = names.index(member)
-        else:
-            index = None
-        if not dot or not option or index is None:
-            hint = (f"; {member!r} names {names.count(member)} members, so give its position (0-{len(names) - 1}) "
-                    "instead" if names.count(member) > 1 else "")
-            raise ValueError(f"Expected fusion options 'members', 'precisions', 'blurs', 'adapt_precisions' or "
-                             f"MEMBER.KEY with MEMBER one of {names} or a position 0-{len(names) - 1}; got {key!r}{hint}")
-        per_member[index][option] = value
+    names = member_names(members, "fusion")
+    per_member = split_member_options(names, member_options, "fusion",
+                                      ("members", "precisions", "blurs", "adapt_precisions"))
     default = tuple(names) == DEFAULT_MEMBERS
     if default and not per_member[0]:
         per_member[0] = dict(DEFAULT_DECODER_OPTIONS)
@@ -201,6 +165,6 @@ def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=No
         precisions = DEFAULT_PRECISIONS if default else [1.0] * len(names)
     if blurs is None:
         blurs = DEFAULT_BLURS if default else [0.0] * len(names)
-    models = [load_forward_model(n, **options) for n, options in zip(names, per_member)]
+    models = load_members(names, per_member)
     return FusedModel(models, precisions=precisions, blurs=blurs,
                       adapt_precisions=_flag(adapt_precisions, "adapt_precisions"))

@@ -17,6 +17,7 @@ BUILTIN_MODELS = {
     "decoder": "pixelai.conv_decoder:load_shipped_decoder",
     "silhouette": "renderers.silhouette_model:SilhouetteModel",
     "fusion": "pixelai.fused_model:load_fusion",
+    "ensemble": "pixelai.ensemble_model:load_ensemble",
     "shaded": "renderers.learned_shading:load_shipped_shaded",
 }
 

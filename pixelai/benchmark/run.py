@@ -39,7 +39,7 @@ from .trials import ADDED_TRIAL_SETTINGS, TrialConfig, load_or_build
 
 TASKS = ("perception", "action")
 DEFAULT_TRUST_WINDOW = 10  # steps; measured on the tuning set and the full benchmark (README)
-DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0}  # pixels, per model; the tuning set and the full benchmark (README)
+DEFAULT_PERCEPTION_BLUR = {"decoder": 2.0, "ensemble": 2.0}  # pixels, per model; the tuning set and the full benchmark (README)
 DEFAULT_COARSE_BLUR = {"shaded": 2.0}  # pixels, per model: its level-2 search (docs/shaded_silhouette.md)
 DEFAULT_LIMIT_TOL = 0.002  # rad, the action's hold at joint limits with method "newton" and action_error "goal" (README)
 
