@@ -18,7 +18,7 @@ def _make_dataset(args) -> int:
     cfg = DatasetConfig(samples=args.samples, uniform_fraction=args.uniform_fraction,
                         operator_fraction=args.operator_fraction, seed=args.seed, min_coverage=args.min_coverage,
                         max_coverage=args.max_coverage, noise_std=args.noise_std, gaussian=args.gaussian,
-                        gaussian_scale=args.gaussian_scale,
+                        gaussian_scale=args.gaussian_scale, gaussian_box=tuple(args.gaussian_box),
                         resolution=tuple(args.resolution) if args.resolution else None)
     data = make_dataset(cfg, show_progress=not args.quiet)
     path = save_dataset(data, args.out)
@@ -126,6 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--gaussian-scale", type=float, default=1.0,
                    help="the third set's Gaussian with its standard deviations times this: above 1 it draws more of "
                         "the poses in its tails, where the benchmark's hardest cores lie (default: %(default)s)")
+    d.add_argument("--gaussian-box", nargs=3, action="append", default=[], metavar=("JOINT", "LOW", "HIGH"),
+                   help="keep the third set's Gaussian draws only with JOINT in [LOW, HIGH] rad (repeatable, one "
+                        "per joint): a set of one region of its poses, e.g. LElbowYaw -2.0857 -0.6, where the "
+                        "hand turns its fingers to the camera")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_make_dataset)
 

@@ -52,6 +52,10 @@ class DatasetConfig:
     resolution: tuple[int, int] | None = None  # None: the world's standard resolution
     gaussian: str = "fitted"  # "fitted" (ML fit to the operator set) or "authors" (facts.md, the benchmark's)
     gaussian_scale: float = 1.0  # the Gaussian's standard deviations times this: > 1 reaches further into its tails
+    gaussian_box: tuple[tuple[str, float, float], ...] = ()
+    """(joint, low, high) rad: the third set's Gaussian truncated to these ranges (its draws outside
+    are redrawn), a set of one region of its poses, e.g. (("LElbowYaw", -2.0857, -0.6),), the tail
+    where the hand turns its fingers to the camera."""
 
     def __post_init__(self):
         if self.samples < 10:
@@ -73,6 +77,10 @@ class DatasetConfig:
             raise ValueError(f"Expected gaussian in {GAUSSIANS}; got {self.gaussian!r}")
         if not (isinstance(self.gaussian_scale, (int, float)) and 0 < self.gaussian_scale <= 10):
             raise ValueError(f"Expected 0 < gaussian_scale <= 10; got {self.gaussian_scale!r}")
+        object.__setattr__(self, "gaussian_box", tuple(_check_box(entry) for entry in self.gaussian_box))
+        names = [joint for joint, _, _ in self.gaussian_box]
+        if len(set(names)) != len(names):
+            raise ValueError(f"Expected each joint at most once in gaussian_box; got {names}")
 
     def counts(self) -> dict[str, int]:
         n_uniform = round(self.samples * self.uniform_fraction)
@@ -88,6 +96,7 @@ REJECTION_REASONS = {
     "band": "outside the coverage band",
     "waypoint": "operator waypoints without the hand near the image centre",
     "limits": "Gaussian draws outside the joint limits",
+    "box": "Gaussian draws outside --gaussian-box",
 }
 """Why a draw gives no kept view; _Rejections counts each."""
 
@@ -116,7 +125,8 @@ class _Rejections:
             fixes = {"band": "widen the band (--min-coverage / --max-coverage)",
                      "waypoint": f"widen DatasetConfig.centre_box ({cfg.centre_box:g}) or lower --min-coverage, "
                                  "which a waypoint must also pass",
-                     "limits": "choose a Gaussian inside the limits (--gaussian)"}
+                     "limits": "choose a Gaussian inside the limits (--gaussian)",
+                     "box": "widen --gaussian-box or raise --gaussian-scale to reach it more often"}
             seen = [r for r in REJECTION_REASONS if self.counts[r]]
             advice = "; ".join(fixes[r] for r in seen)
             raise RuntimeError(
@@ -124,6 +134,22 @@ class _Rejections:
                 f"at most {cfg.max_coverage:g} of; got none in {self.limit} draws in a row ("
                 + ", ".join(f"{self.counts[r]} {REJECTION_REASONS[r]}" for r in seen)
                 + "). " + advice[0].upper() + advice[1:] + f"; or give this method a smaller share ({share})")
+
+
+def _check_box(entry) -> tuple[str, float, float]:
+    """One gaussian_box entry (joint, low, high) with low < high inside the joint's limits."""
+    try:
+        joint, low, high = entry
+        low, high = float(low), float(high)
+    except (TypeError, ValueError):
+        raise ValueError(f"Expected gaussian_box entries (joint, low, high) in rad; got {entry!r}") from None
+    if joint not in JOINT_LIMITS:
+        raise ValueError(f"Expected a gaussian_box joint among {JOINT_NAMES}; got {joint!r}")
+    lo_limit, hi_limit = JOINT_LIMITS[joint]
+    if not lo_limit <= low < high <= hi_limit:
+        raise ValueError(f"Expected {joint}'s gaussian_box low < high within its limits [{lo_limit}, {hi_limit}] rad; "
+                         f"got [{low}, {high}]")
+    return joint, low, high
 
 
 def _keep(world, q, cfg) -> np.ndarray | None:
@@ -205,13 +231,17 @@ def fit_gaussian(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def sample_gaussian(world, n, rng, cfg, mean, cov, progress=None, *, max_rejected=MAX_REJECTED):
     rejections = _Rejections("gaussian", cfg, max_rejected)
+    box = [(JOINT_NAMES.index(joint), low, high) for joint, low, high in cfg.gaussian_box]
 
     def draw():
-        while True:  # samples outside the joint limits are redrawn
+        while True:  # samples outside the joint limits or the box are redrawn
             q = rng.multivariate_normal(mean, cov)
-            if np.all(q >= _LOWER) and np.all(q <= _UPPER):
+            if not (np.all(q >= _LOWER) and np.all(q <= _UPPER)):
+                rejections.rejected("limits")
+            elif not all(low <= q[j] <= high for j, low, high in box):
+                rejections.rejected("box")
+            else:
                 return q
-            rejections.rejected("limits")
 
     return _collect(world, n, draw, cfg, rejections, progress)
 

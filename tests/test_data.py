@@ -7,6 +7,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.data import (METHODS, REJECTION_REASONS, DatasetConfig, fit_gaussian, load_dataset,  # noqa: E402
                           make_dataset, save_dataset)
 
@@ -130,6 +131,26 @@ def test_a_wider_gaussian_reaches_further_into_its_tails():
 
     # the joint limits and the view filter cut the widened tails: 1.37x here, not 2x
     assert np.median(mahalanobis(wide["angles"])) > 1.2 * np.median(mahalanobis(plain["angles"]))
+
+
+def test_a_gaussian_box_truncates_the_gaussian_to_a_region():
+    """gaussian_box keeps the Gaussian's draws with the joint inside the range, and only there."""
+    box = (("LElbowYaw", -2.08, -0.6),)
+    kw = dict(samples=40, seed=9, uniform_fraction=0.0, operator_fraction=0.0, gaussian="authors")
+    data = make_dataset(DatasetConfig(**kw, gaussian_box=box), show_progress=False)
+    elbow_yaw = data["angles"][:, JOINT_NAMES.index("LElbowYaw")]
+    assert elbow_yaw.max() <= -0.6 and elbow_yaw.min() >= -2.08
+    assert data["provenance"]["config"]["gaussian_box"] == box
+    with pytest.raises(ValueError, match="gaussian_box joint among"):
+        DatasetConfig(gaussian_box=(("LElbowYow", -1.0, 0.0),))
+    with pytest.raises(ValueError, match="within its limits"):
+        DatasetConfig(gaussian_box=(("LElbowYaw", -3.0, 0.0),))
+    with pytest.raises(ValueError, match="within its limits"):
+        DatasetConfig(gaussian_box=(("LElbowYaw", 0.5, 0.1),))
+    with pytest.raises(ValueError, match="at most once"):
+        DatasetConfig(gaussian_box=(("LElbowYaw", -1.0, 0.0), ("LElbowYaw", -0.5, 0.5)))
+    with pytest.raises(ValueError, match="entries"):
+        DatasetConfig(gaussian_box=(("LElbowYaw", -1.0),))
 
 
 @pytest.mark.parametrize("method, fractions", [("operator", dict(uniform_fraction=0.0, operator_fraction=0.5)),
