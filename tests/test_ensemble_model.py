@@ -8,7 +8,7 @@ from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, SHIPPED_FOURIER_CHECKPOINT
 from pixelai.ensemble_model import EnsembleModel, load_ensemble
 from pixelai.free_energy import jacobian_forward
 
-from .toy_models import LinearModel, SmoothModel
+from .toy_models import LinearModel, SmoothModel, central_differences
 
 PARAMS = InferenceParams(sigma_v=1e-3, beta=100.0, k=0.1, dt=0.1)
 MU = torch.tensor([[0.1, -0.2], [0.05, 0.2]], dtype=torch.float64)
@@ -27,12 +27,7 @@ def test_its_jacobian_matches_finite_differences():
     g, jac = ensemble.jacobian(MU)
     assert g.shape == (2, 20) and jac.shape == (2, 20, 2)
     torch.testing.assert_close(g, ensemble(MU).flatten(1))
-    eps = 1e-6
-    for j in range(2):
-        step = torch.zeros_like(MU)
-        step[:, j] = eps
-        fd = (ensemble(MU + step) - ensemble(MU - step)).flatten(1) / (2 * eps)
-        torch.testing.assert_close(jac[:, :, j], fd, atol=1e-8, rtol=1e-6)
+    torch.testing.assert_close(jac, central_differences(ensemble, MU), atol=1e-8, rtol=1e-6)
     g_ad, jac_ad = jacobian_forward(ensemble, MU, use_own=False)  # the engine's path without its own jacobian
     torch.testing.assert_close(jac, jac_ad)
 

@@ -10,7 +10,7 @@ from pixelai.fused_model import load_fusion
 from pixelai.image_blur import GaussianBlur
 
 from .test_engine_agent import IntegratorWorld
-from .toy_models import LinearModel, SmoothModel
+from .toy_models import LinearModel, SmoothModel, central_differences
 
 PARAMS = InferenceParams(sigma_v=1e-3, beta=100.0, k=0.1, dt=0.1)
 
@@ -36,12 +36,7 @@ def test_the_likelihood_jacobian_matches_finite_differences():
     g, jac = lik.jacobian(mu)
     assert g.shape == (2, 40) and jac.shape == (2, 40, 2)
     torch.testing.assert_close(g, lik(mu).flatten(1))
-    eps = 1e-6
-    for j in range(2):
-        step = torch.zeros_like(mu)
-        step[:, j] = eps
-        fd = (lik(mu + step) - lik(mu - step)).flatten(1) / (2 * eps)
-        torch.testing.assert_close(jac[:, :, j], fd, atol=1e-8, rtol=1e-6)
+    torch.testing.assert_close(jac, central_differences(lik, mu), atol=1e-8, rtol=1e-6)
 
 
 @pytest.mark.parametrize("method", ["newton", "gradient"])

@@ -81,3 +81,13 @@ class WavyModel(ForwardModel):
         waves = 0.5 + 0.3 * torch.sin(5 * mu[:, :1] + self.phase.to(mu.dtype))
         linear = 0.5 + mu @ self.A.T.to(mu.dtype)
         return torch.cat([waves, linear], dim=1).reshape(-1, 1, *self.image_shape)
+
+
+def central_differences(f, mu, eps=1e-6):
+    """(B, P, n): central differences of f(mu).flatten(1) in each joint of mu (B, n)."""
+    columns = []
+    for j in range(mu.shape[1]):
+        step = torch.zeros_like(mu)
+        step[:, j] = eps
+        columns.append((f(mu + step) - f(mu - step)).flatten(1) / (2 * eps))
+    return torch.stack(columns, dim=2)
