@@ -7,6 +7,7 @@ live in the ``renderers`` package (PyBullet, pytorch-kinematics).
 from .agent import ActiveInferenceAgent, AgentStep, ClosedLoopLog, run_closed_loop
 from .constants import IMAGE_SHAPE, JOINT_NAMES
 from .conv_decoder import ConvDecoder
+from .ensemble_model import EnsembleModel
 from .forward_model import ForwardModel
 from .fused_model import FusedModel
 from .inference_params import InferenceParams
@@ -17,6 +18,7 @@ from .registry import available_forward_models, load_forward_model
 __all__ = [
     "IMAGE_SHAPE",
     "ConvDecoder",
+    "EnsembleModel",
     "JOINT_NAMES",
     "ForwardModel",
     "FusedModel",

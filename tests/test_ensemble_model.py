@@ -5,7 +5,8 @@ import torch
 
 from pixelai import InferenceParams, load_forward_model, perceive
 from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, SHIPPED_FOURIER_CHECKPOINT
-from pixelai.ensemble_model import EnsembleModel, load_ensemble
+from pixelai import EnsembleModel
+from pixelai.ensemble_model import load_ensemble
 from pixelai.free_energy import jacobian_forward
 
 from .toy_models import LinearModel, SmoothModel, central_differences
