@@ -18,8 +18,9 @@ ARCHITECTURE_VERSION = 1
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "decoder_sim.pt"
 # The shipped checkpoints by width: 1 is the released architecture, 2 the same trained wider.
 SHIPPED_CHECKPOINTS = {1: SHIPPED_CHECKPOINT, 2: SHIPPED_CHECKPOINT.with_name("decoder_sim_w2.pt")}
-# The wider decoder with four Fourier bands, the ensemble's second member (pixelai.ensemble_model).
-SHIPPED_FOURIER_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_fourier4.pt")
+# Stage w5 of the wider decoder (shipped as width 2 until stage w6): the fusion's decoder and the
+# ensemble's second member (docs/decoder_training.md).
+STAGE_W5_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_stage_w5.pt")
 MAX_FOURIER_BANDS = 12  # 2^11 pi: periods far below a degree over any joint's range
 
 # Keys of the authors' released state_dict, in the order of this module's layers.

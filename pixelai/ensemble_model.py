@@ -6,7 +6,7 @@ Unlike the fusion (pixelai.fused_model, a sum of the members' free energies), th
 single model of the image, so the engine, the benchmark and the plots treat it like any other.
 Decoders trained apart err differently at a view; their mean errs less where it matters to
 perception (docs/decoder_training.md, "An ensemble of two decoders"). The registry's "ensemble"
-defaults to the two shipped wider decoders.
+defaults to the two shipped wider decoders, stages w6 and w5.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ DEFAULT_MEMBERS = ("decoder", "decoder")
 
 
 def _default_member_options() -> list[dict]:
-    from .conv_decoder import SHIPPED_CHECKPOINTS, SHIPPED_FOURIER_CHECKPOINT
+    from .conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
 
-    return [{"path": str(SHIPPED_CHECKPOINTS[2])}, {"path": str(SHIPPED_FOURIER_CHECKPOINT)}]
+    return [{"path": str(SHIPPED_CHECKPOINTS[2])}, {"path": str(STAGE_W5_CHECKPOINT)}]
 
 
 class EnsembleModel(ForwardModel):
@@ -66,7 +66,7 @@ def load_ensemble(*, members: str | Sequence[str] = DEFAULT_MEMBERS, weights=Non
     (a sequence or an 'a,b' string; default equal). member_options "MEMBER.KEY": VALUE go to
     load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0, e.g.
     {"1.path": "runs/x/best.pt"}; without any, the default members are the two shipped wider
-    decoders (stage w5, `decoder_sim_w2.pt`, and the four-band one, `decoder_sim_w2_fourier4.pt`)."""
+    decoders (stage w6, `decoder_sim_w2.pt`, and stage w5, `decoder_sim_w2_stage_w5.pt`)."""
     names = member_names(members, "ensemble")
     per_member = split_member_options(names, member_options, "ensemble", ("members", "weights"))
     if tuple(names) == DEFAULT_MEMBERS and not any(per_member):

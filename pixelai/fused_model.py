@@ -21,6 +21,7 @@ from collections.abc import Sequence
 
 import torch
 
+from .conv_decoder import STAGE_W5_CHECKPOINT
 from .forward_model import ForwardModel
 from .free_energy import jacobian_forward
 from .image_blur import GaussianBlur
@@ -38,8 +39,9 @@ DEFAULT_BLURS = (2.0, 0.0)
 DEFAULT_ADAPT = True
 """Re-estimate the precisions at the settled belief (FusedModel's adapt_precisions): on the tuning
 set it lowers the mean MAE at levels 1 and 2 (docs/fusion.md)."""
-DEFAULT_DECODER_OPTIONS = {"width": "2"}
-"""The default members' decoder, unless decoder options are given: the wider shipped one."""
+DEFAULT_DECODER_OPTIONS = {"path": str(STAGE_W5_CHECKPOINT)}
+"""The default members' decoder, unless decoder options are given: the wider one of stage w5, whose
+fusion is lower at level 2 than with stage w6 (README, fusion)."""
 
 
 class FusedLikelihood(torch.nn.Module):
@@ -154,7 +156,7 @@ def load_fusion(*, members: str | Sequence[str] = DEFAULT_MEMBERS, precisions=No
     to load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0 (which
     tells apart members of one name), e.g. {"decoder.path": "runs/x/best.pt"} or, with members
     "decoder,decoder", {"1.path": "runs/x/best.pt"}; the default members' decoder without any is
-    the wider shipped one (DEFAULT_DECODER_OPTIONS)."""
+    the wider one of stage w5 (DEFAULT_DECODER_OPTIONS)."""
     names = member_names(members, "fusion")
     per_member = split_member_options(names, member_options, "fusion",
                                       ("members", "precisions", "blurs", "adapt_precisions"))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from pixelai import InferenceParams, load_forward_model, perceive
-from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, SHIPPED_FOURIER_CHECKPOINT
+from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
 from pixelai import EnsembleModel
 from pixelai.ensemble_model import load_ensemble
 from pixelai.free_energy import jacobian_forward
@@ -66,8 +66,8 @@ def test_bad_members_and_weights_are_refused():
 
 
 def test_the_registry_default_is_the_two_shipped_wider_decoders():
-    ensemble = load_forward_model("ensemble")
-    assert [(m.width, m.fourier_bands) for m in ensemble.members] == [(2, 0), (2, 4)]
-    assert SHIPPED_FOURIER_CHECKPOINT.is_file() and ensemble.weights == (0.5, 0.5)
+    ensemble = load_forward_model("ensemble")  # stages w6 and w5
+    assert [(m.width, m.fourier_bands) for m in ensemble.members] == [(2, 4), (2, 0)]
+    assert STAGE_W5_CHECKPOINT.is_file() and ensemble.weights == (0.5, 0.5)
     mixed = load_ensemble(weights="2,1", **{"0.path": str(SHIPPED_CHECKPOINTS[1]), "1.width": "2"})
     assert [m.width for m in mixed.members] == [1, 2] and mixed.weights == pytest.approx((2 / 3, 1 / 3))

@@ -151,7 +151,7 @@ def test_the_registry_builds_it_from_command_line_strings():
     assert [type(m).__name__ for m in fused.members] == ["ConvDecoder", "SilhouetteModel"]
     assert fused.likelihood.precisions == (1.0, 0.1) and fused.likelihood.blurs == (2.0, 0.5)
     assert not fused.likelihood.adapt_precisions
-    assert fused.members[0].width == 2  # the default members' decoder is the wider one
+    assert (fused.members[0].width, fused.members[0].fourier_bands) == (2, 0)  # the wider one of stage w5
     narrow = load_fusion(**{"decoder.path": str(SHIPPED_CHECKPOINTS[1])})
     assert narrow.members[0].width == 1 and narrow.likelihood.precisions == (1.0, 0.1)
     assert narrow.likelihood.adapt_precisions
