@@ -45,11 +45,15 @@ def fresh_views(poses: int, seed: int, world_seed: int, *, coverage: list | None
     return np.array(angles), np.array(views)
 
 
-def per_image_mse(checkpoint, angles: np.ndarray, views: np.ndarray) -> np.ndarray:
-    """(N,) mean squared error of each of the checkpoint's predictions against the views."""
+def per_image_mse(checkpoint, angles: np.ndarray, views: np.ndarray, batch: int = 500) -> np.ndarray:
+    """(N,) mean squared error of each of the checkpoint's predictions against the views (N, 1, 56, 80)."""
+    model = ConvDecoder.from_checkpoint(checkpoint).eval()
+    out = []
     with torch.no_grad():
-        pred = ConvDecoder.from_checkpoint(checkpoint).eval()(torch.tensor(angles, dtype=torch.float32))
-    return ((pred.numpy() - views) ** 2).mean(axis=(1, 2, 3))
+        for i in range(0, len(angles), batch):
+            pred = model(torch.tensor(angles[i:i + batch], dtype=torch.float32)).numpy()
+            out.append(((pred - views[i:i + batch]) ** 2).mean(axis=(1, 2, 3)))
+    return np.concatenate(out)
 
 
 def main(argv=None) -> dict:

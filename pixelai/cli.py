@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the poses in its tails, where the benchmark's hardest cores lie (default: %(default)s)")
     d.add_argument("--gaussian-box", nargs=3, action="append", default=[], metavar=("JOINT", "LOW", "HIGH"),
                    help="keep the third set's Gaussian draws only with JOINT in [LOW, HIGH] rad (repeatable, one "
-                        "per joint): a set of one region of its poses, e.g. LElbowYaw -2.0857 -0.6, where the "
+                        "per joint): a set of one region of its poses, e.g. LElbowYaw -2.08 -0.6, where the "
                         "hand turns its fingers to the camera")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_make_dataset)

@@ -54,7 +54,7 @@ class DatasetConfig:
     gaussian_scale: float = 1.0  # the Gaussian's standard deviations times this: > 1 reaches further into its tails
     gaussian_box: tuple[tuple[str, float, float], ...] = ()
     """(joint, low, high) rad: the third set's Gaussian truncated to these ranges (its draws outside
-    are redrawn), a set of one region of its poses, e.g. (("LElbowYaw", -2.0857, -0.6),), the tail
+    are redrawn), a set of one region of its poses, e.g. (("LElbowYaw", -2.08, -0.6),), the tail
     where the hand turns its fingers to the camera."""
 
     def __post_init__(self):
