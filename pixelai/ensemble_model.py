@@ -5,7 +5,7 @@
 Unlike the fusion (pixelai.fused_model, a sum of the members' free energies), the ensemble is a
 single model of the image, so the engine, the benchmark and the plots treat it like any other.
 Decoders trained apart err differently at a view; their mean errs less where it matters to
-perception (docs/decoder_training.md, "An ensemble of two decoders"). The registry's "ensemble"
+perception (docs/decoder_training.md, "An ensemble of decoders"). The registry's "ensemble"
 defaults to the two shipped wider decoders, stages w6 and w5.
 """
 
@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 import torch
 
+from .conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
 from .forward_model import ForwardModel
 from .free_energy import jacobian_forward
 from .model_members import check_members, load_members, member_floats, member_names, split_member_options
@@ -22,10 +23,8 @@ from .model_members import check_members, load_members, member_floats, member_na
 DEFAULT_MEMBERS = ("decoder", "decoder")
 
 
-def _default_member_options() -> list[dict]:
-    from .conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
-
-    return [{"path": str(SHIPPED_CHECKPOINTS[2])}, {"path": str(STAGE_W5_CHECKPOINT)}]
+DEFAULT_MEMBER_OPTIONS = ({"path": str(SHIPPED_CHECKPOINTS[2])}, {"path": str(STAGE_W5_CHECKPOINT)})
+"""The default members' checkpoints: stages w6 and w5 of the wider decoder."""
 
 
 class EnsembleModel(ForwardModel):
@@ -70,5 +69,5 @@ def load_ensemble(*, members: str | Sequence[str] = DEFAULT_MEMBERS, weights=Non
     names = member_names(members, "ensemble")
     per_member = split_member_options(names, member_options, "ensemble", ("members", "weights"))
     if tuple(names) == DEFAULT_MEMBERS and not any(per_member):
-        per_member = _default_member_options()
+        per_member = [dict(options) for options in DEFAULT_MEMBER_OPTIONS]
     return EnsembleModel(load_members(names, per_member), weights=weights)
