@@ -43,15 +43,37 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.conv_decoder import ConvDecoder  # noqa: E402
+from pixelai.ensemble_model import EnsembleModel  # noqa: E402
 from pixelai.fixed_point_loss import fixed_point_shift, settle  # noqa: E402
 from perception_error_breakdown import core_coverage, load_trials  # noqa: E402
 from perception_over_seeds import over_seeds, print_over_seeds  # noqa: E402
 
 
+def load_decoders(spec) -> ConvDecoder | EnsembleModel:
+    """The decoder a CHECKPOINT argument names (eval mode): one checkpoint's path, or members joined by
+    '+', each 'PATH' or 'W*PATH' (W > 0 its weight), as an EnsembleModel of their decoders."""
+    spec = str(spec)
+    if "+" not in spec:
+        return ConvDecoder.from_checkpoint(spec).eval()
+    paths, weights = [], []
+    for token in spec.split("+"):
+        weight, star, path = token.partition("*")
+        if not star:
+            weight, path = "1", token
+        try:
+            weights.append(float(weight))
+        except ValueError:
+            raise ValueError(f"Expected an ensemble member as PATH or W*PATH (W a number); got {token!r} in {spec!r}") from None
+        if not path:
+            raise ValueError(f"Expected a checkpoint path in each member of {spec!r}; got {token!r}")
+        paths.append(path)
+    return EnsembleModel([ConvDecoder.from_checkpoint(p) for p in paths], weights=weights).eval()
+
+
 def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float, steps: int = 0) -> np.ndarray:
     """(C, n) delta in degrees at each core (float64): linearised, or with steps > 0 the settled
-    minimum's mu* - q."""
-    model = ConvDecoder.from_checkpoint(checkpoint).eval()
+    minimum's mu* - q. checkpoint: a path or an ensemble's spec (load_decoders)."""
+    model = load_decoders(checkpoint)
     q, x = torch.as_tensor(cores, dtype=torch.float64), torch.as_tensor(views, dtype=torch.float64)
 
     def jacobian(mu):  # the decoder's float32 pass, the solves in float64
@@ -147,7 +169,8 @@ def worst_cores(trials: Path, shifts: np.ndarray, k: int) -> list[dict]:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoints", nargs="+", type=Path, help="ConvDecoder checkpoints")
+    ap.add_argument("checkpoints", nargs="+", type=Path,
+                    help="ConvDecoder checkpoints; 'A.pt+B.pt' (or '2*A.pt+B.pt') an ensemble of them")
     source = ap.add_mutually_exclusive_group(required=True)
     source.add_argument("--trials", type=Path, help="a benchmark results directory with trials.npz")
     source.add_argument("--seeds", type=int, nargs="+",

@@ -339,3 +339,35 @@ def test_fixed_point_shift_script_splits_the_shift_into_decoder_and_noise(monkey
     np.savez(tmp_path / "trials.npz", cores=cores, core_images=clean)  # noise-free views: no noise part
     report = main([str(SHIPPED_CHECKPOINT), "--trials", str(tmp_path), "--noise-split"])
     assert max(report["split"][str(SHIPPED_CHECKPOINT)]["noise"].values()) == 0.0
+
+
+def test_fixed_point_shift_script_takes_an_ensemble_of_decoders(monkeypatch, tmp_path):
+    """'W*A+B' names pixelai.EnsembleModel of the two decoders: its shift is that of the weighted mean of
+    their predictions and Jacobians."""
+    from pathlib import Path
+
+    from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, ConvDecoder
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fixed_point_shift import core_shifts, main
+
+    narrow, wide = (ConvDecoder.from_checkpoint(SHIPPED_CHECKPOINTS[w]).eval() for w in (1, 2))
+    cores = torch.tensor([[0.3, 0.1, 0.2, -0.8], [0.54, 0.0, 0.13, -0.7]])
+    with torch.no_grad():
+        views = narrow(cores + math.radians(2.0)).numpy()
+    (g1, j1), (g2, j2) = narrow.jacobian(cores), wide.jacobian(cores)
+    g, jac = (2 * g1.double() + g2.double()) / 3, (2 * j1.double() + j2.double()) / 3
+    expected = np.degrees(fixed_point_shift(jac, torch.as_tensor(views, dtype=torch.float64) - g.reshape(views.shape),
+                                            blur=2.0).numpy())
+    spec = f"2*{SHIPPED_CHECKPOINTS[1]}+{SHIPPED_CHECKPOINTS[2]}"
+    got = core_shifts(spec, cores.numpy(), views, 2.0)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    assert np.abs(got - core_shifts(SHIPPED_CHECKPOINTS[1], cores.numpy(), views, 2.0)).max() > 0.01
+    np.savez(tmp_path / "trials.npz", cores=cores.numpy(), core_images=views)
+    report = main([spec, "--trials", str(tmp_path)])
+    np.testing.assert_allclose(list(report["checkpoints"][spec].values()), np.abs(got).mean(axis=0), atol=6e-4)
+    for bad, match in ((f"x*{SHIPPED_CHECKPOINTS[1]}+{SHIPPED_CHECKPOINTS[2]}", "W a number"),
+                       (f"{SHIPPED_CHECKPOINTS[1]}+", "a checkpoint path"),
+                       (f"0*{SHIPPED_CHECKPOINTS[1]}+{SHIPPED_CHECKPOINTS[2]}", "weights > 0")):
+        with pytest.raises(ValueError, match=match):
+            core_shifts(bad, cores.numpy(), views, 2.0)
