@@ -43,20 +43,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pixelai.atomic_io import atomic_text  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.conv_decoder import ConvDecoder  # noqa: E402
-from pixelai.ensemble_model import EnsembleModel  # noqa: E402
+from pixelai.ensemble_model import EnsembleModel, variance_precision  # noqa: E402
 from pixelai.fixed_point_loss import fixed_point_shift, settle  # noqa: E402
+from pixelai.image_blur import GaussianBlur  # noqa: E402
 from perception_error_breakdown import core_coverage, load_trials  # noqa: E402
 from perception_over_seeds import over_seeds, print_over_seeds  # noqa: E402
 
 
 def load_decoders(spec) -> ConvDecoder | EnsembleModel:
     """The decoder a CHECKPOINT argument names (eval mode): one checkpoint's path, or members joined by
-    '+', each 'PATH' or 'W*PATH' (W > 0 its weight), as an EnsembleModel of their decoders."""
+    '+', each 'PATH' or 'W*PATH' (W > 0 its weight), with an optional '@LAMBDA' suffix (the
+    variance_weight), as an EnsembleModel of their decoders."""
     spec = str(spec)
     if "+" not in spec:
         return ConvDecoder.from_checkpoint(spec).eval()
+    members, _, variance_weight = spec.rpartition("@") if "@" in spec else (spec, "", None)
     paths, weights = [], []
-    for token in spec.split("+"):
+    for token in members.split("+"):
         weight, star, path = token.partition("*")
         if not star:
             weight, path = "1", token
@@ -67,7 +70,8 @@ def load_decoders(spec) -> ConvDecoder | EnsembleModel:
         if not path:
             raise ValueError(f"Expected a checkpoint path in each member of {spec!r}; got {token!r}")
         paths.append(path)
-    return EnsembleModel([ConvDecoder.from_checkpoint(p) for p in paths], weights=weights).eval()
+    return EnsembleModel([ConvDecoder.from_checkpoint(p) for p in paths], weights=weights,
+                         variance_weight=variance_weight).eval()
 
 
 def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float, steps: int = 0) -> np.ndarray:
@@ -75,14 +79,19 @@ def core_shifts(checkpoint, cores: np.ndarray, views: np.ndarray, blur: float, s
     minimum's mu* - q. checkpoint: a path or an ensemble's spec (load_decoders)."""
     model = load_decoders(checkpoint)
     q, x = torch.as_tensor(cores, dtype=torch.float64), torch.as_tensor(views, dtype=torch.float64)
+    variance_weight = getattr(model, "variance_weight", None)
+    own = model.jacobian if variance_weight is None else model.jacobian_with_variance
 
     def jacobian(mu):  # the decoder's float32 pass, the solves in float64
-        return tuple(t.double() for t in model.jacobian(mu.float()))
+        return tuple(t.double() for t in own(mu.float()))
 
     if steps:
-        return np.degrees((settle(jacobian, q, x, steps=steps, blur=blur)[0] - q).numpy())
-    g, jac = jacobian(q)
-    return np.degrees(fixed_point_shift(jac, x - g.reshape(x.shape), blur=blur).numpy())
+        return np.degrees((settle(jacobian, q, x, steps=steps, blur=blur, variance_weight=variance_weight)[0]
+                           - q).numpy())
+    g, jac, *variance = jacobian(q)
+    weights = None if variance_weight is None else \
+        variance_precision(variance[0].reshape(x.shape), variance_weight, GaussianBlur(blur) if blur else None)
+    return np.degrees(fixed_point_shift(jac, x - g.reshape(x.shape), blur=blur, pixel_weights=weights).numpy())
 
 
 def clean_views(cores: np.ndarray) -> np.ndarray:
@@ -170,7 +179,7 @@ def worst_cores(trials: Path, shifts: np.ndarray, k: int) -> list[dict]:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", type=Path,
-                    help="ConvDecoder checkpoints; 'A.pt+B.pt' (or '2*A.pt+B.pt') an ensemble of them")
+                    help="ConvDecoder checkpoints; 'A.pt+B.pt' (or '2*A.pt+B.pt', 'A.pt+B.pt@1500') an ensemble of them")
     source = ap.add_mutually_exclusive_group(required=True)
     source.add_argument("--trials", type=Path, help="a benchmark results directory with trials.npz")
     source.add_argument("--seeds", type=int, nargs="+",

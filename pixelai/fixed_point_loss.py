@@ -25,17 +25,19 @@ import math
 import torch
 
 from .free_energy import metric_solve
+from .ensemble_model import variance_precision
 from .image_blur import GaussianBlur
 
 
 def fixed_point_shift(jac: torch.Tensor, residual: torch.Tensor, *, blur: float = 0.0,
-                      damping: float = 1e-3) -> torch.Tensor:
+                      damping: float = 1e-3, pixel_weights: torch.Tensor | None = None) -> torch.Tensor:
     """delta (B, n) rad: the linearised shift of perception's fixed point from the true pose.
 
     jac: (B, P, n) dg/dmu at the true poses (image units per rad), P = C * H * W; residual:
     (B, C, H, W), x - g(q) in image units (intensities in [0, 1]), the same dtype. blur: the std
     (pixels) of the low-pass B that perception sees its error through (perceive's error_blur;
-    0: none). damping: metric_solve's. Differentiable in residual (and in jac).
+    0: none). damping: metric_solve's. pixel_weights: (B, C, H, W) precisions W > 0 on the
+    blurred error (J^T B W B J and J^T B W B r; None: 1). Differentiable in residual (and in jac).
     """
     if not (math.isfinite(blur) and blur >= 0):
         raise ValueError(f"Expected blur >= 0 (pixels); got {blur!r}")
@@ -48,11 +50,17 @@ def fixed_point_shift(jac: torch.Tensor, residual: torch.Tensor, *, blur: float 
     if blur:
         smooth = GaussianBlur(blur)
         jac, residual = smooth.jacobian(jac, residual.shape[1:]), smooth(residual)
+    if pixel_weights is not None:
+        if pixel_weights.shape != residual.shape:
+            raise ValueError(f"Expected pixel_weights shaped like the residual {tuple(residual.shape)}; got "
+                             f"{tuple(pixel_weights.shape)}")
+        root = pixel_weights.sqrt()
+        jac, residual = jac * root.reshape(len(jac), -1, 1), residual * root
     return metric_solve(jac, residual, damping=damping)
 
 
 def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, blur: float = 0.0,
-           damping: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+           damping: float = 1e-3, variance_weight: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(mu* (B, n) rad, dg/dmu there (B, P, n)): where perception settles from the true poses.
 
     `steps` Levenberg-Marquardt steps on (x - g(mu))^T B^2 (x - g(mu)) from angles (B, n) rad,
@@ -60,28 +68,43 @@ def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, 
     multiplied by 4, the step undone, after one that does not. jacobian: mu (B, n) -> (g(mu)
     (B, P), dg/dmu (B, P, n)), e.g. ConvDecoder.jacobian in eval mode, called `steps` + 1 times
     under no_grad; images (B, C, H, W) the views x there, P = C * H * W; blur as fixed_point_shift's.
+    variance_weight lambda (an ensemble's, pixelai.EnsembleModel): jacobian also returns the
+    predictive variance V (B, P), and each step weighs the blurred error by 1 / (1 + lambda B V) at
+    the current mu, as perceive does.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"Expected steps an int >= 0; got {steps!r}")
     smooth = GaussianBlur(blur) if blur else None
 
-    def error(g):  # (B,) the blurred squared image error
-        residual = images - g.reshape(images.shape)
-        return ((residual if smooth is None else smooth(residual)) ** 2).flatten(1).sum(dim=1)
+    def blurred(t):
+        return t if smooth is None else smooth(t)
+
+    def evaluate(mu):  # g, J and the pixel weights at mu (None without variance_weight)
+        out = jacobian(mu)
+        if variance_weight is None:
+            return out[0], out[1], None
+        return out[0], out[1], variance_precision(out[2].reshape(images.shape), variance_weight, smooth)
+
+    def error(g, weights):  # (B,) the blurred squared image error, weighed
+        squared = blurred(images - g.reshape(images.shape)) ** 2
+        return (squared if weights is None else weights * squared).flatten(1).sum(dim=1)
 
     with torch.no_grad():
         mu = angles
-        g, jac = jacobian(mu)
-        err = error(g)
+        g, jac, weights = evaluate(mu)
+        err = error(g, weights)
         lam = torch.full_like(err, damping)
         for _ in range(steps):
-            trial = mu + fixed_point_shift(jac, images - g.reshape(images.shape), blur=blur, damping=lam)
-            g_new, jac_new = jacobian(trial)
-            err_new = error(g_new)
-            better = err_new < err
+            trial = mu + fixed_point_shift(jac, images - g.reshape(images.shape), blur=blur, damping=lam,
+                                           pixel_weights=weights)
+            g_new, jac_new, weights_new = evaluate(trial)
+            better = error(g_new, weights) < err
             keep = better[:, None]
             mu, g = torch.where(keep, trial, mu), torch.where(keep, g_new, g)
-            jac, err = torch.where(keep[:, :, None], jac_new, jac), torch.where(better, err_new, err)
+            jac = torch.where(keep[:, :, None], jac_new, jac)
+            if weights is not None:
+                weights = torch.where(keep[:, :, None, None], weights_new, weights)
+            err = torch.where(better, error(g, weights), err)
             lam = torch.where(better, lam / 3, lam * 4).clamp(1e-6, 1e6)
     return mu, jac
 

@@ -27,6 +27,7 @@ import torch
 from .constants import JOINT_LIMITS
 from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, jacobian_forward, laplace_newton_step,
                           mean_squared, perception_term, predict_with_graph, prediction_error, to_normalized)
+from .ensemble_model import variance_precision
 from .image_blur import GaussianBlur
 from .inference_params import GRADIENT_SPACES, InferenceParams
 from .robust_likelihood import cauchy_cost, cauchy_weights, check_robust_scale
@@ -223,6 +224,11 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
         1 / (1 + e^2 / c^2) at the current belief and accepts a step only if it lowers the Cauchy
         free energy, so pixels the model cannot fit (|e| >> c) stop pulling the belief (for a
         model with a likelihood, e is its channels' error).
+    A model with a `variance_weight` lambda (EnsembleModel's, an extension; newton only) gives its
+    predictive variance V (B, P) with `jacobian_with_variance`, and each Newton step weighs the
+    pixels of the (blurred) error by the precision 1 / (1 + lambda B V) at the current belief,
+    held fixed within the step (its acceptance compares the errors so weighed; with robust_scale
+    the Cauchy weights apply on top). The logged error stays that of e_v itself.
     A single trial (B = 1) that diverges raises DivergenceError; in a batch the trial is marked
     failed (mu NaN) and the others go on.
     """
@@ -251,6 +257,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     model, observe = sensory_form(model)
     if observe is not None:
         x_all = observe(x_all)
+    variance_weight = getattr(model, "variance_weight", None)
+    if variance_weight is not None and method != "newton":
+        raise ValueError(f"Expected method='newton' for a model with a variance_weight; got method={method!r}")
     reweigh = model.channel_weights if getattr(model, "adapt_precisions", False) else None
     if reweigh is not None and method != "newton":
         raise ValueError(f"Expected method='newton' for a model that adapts its precisions; got method={method!r}")
@@ -279,7 +288,12 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     with eval_mode(model):
         for t in range(steps):
             if method == "newton":
-                g, jac = jacobian_forward(model, mu)
+                if variance_weight is None:
+                    g, jac = jacobian_forward(model, mu)
+                else:
+                    g, jac, variance = model.jacobian_with_variance(mu)
+                    variance = variance.reshape(x.shape)
+                    root_p = variance_precision(variance, variance_weight, blur).sqrt()
                 g = g.reshape(x.shape)
             else:
                 leaf, g = predict_with_graph(model, mu)
@@ -296,6 +310,8 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                 e_plain = e_fit
                 if weights is not None:
                     e_fit, j_fit = weigh_channels(e_fit, weights), weigh_channels(j_fit, weights, x.shape[1])
+                if variance_weight is not None:
+                    e_fit, j_fit = e_fit * root_p, j_fit * root_p.reshape(len(mu), -1, 1)
                 e_step, j_step = e_fit, j_fit
                 if robust is not None:  # IRLS: the pixels weighed by the Cauchy weights at this belief
                     root_w = cauchy_weights(e_fit, robust).sqrt()
@@ -307,6 +323,7 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
                     e_new = prediction_error(x, model(candidate))
                     e_new = e_new if blur is None else blur(e_new)
                     e_new = e_new if weights is None else weigh_channels(e_new, weights)
+                    e_new = e_new if variance_weight is None else e_new * root_p
                     if robust is None:
                         better = mean_squared(e_new) < mean_squared(e_fit)
                     else:

@@ -71,3 +71,69 @@ def test_the_registry_default_is_the_two_shipped_wider_decoders():
     assert STAGE_W5_CHECKPOINT.is_file() and ensemble.weights == (0.5, 0.5)
     mixed = load_ensemble(weights="2,1", **{"0.path": str(SHIPPED_CHECKPOINTS[1]), "1.width": "2"})
     assert [m.width for m in mixed.members] == [1, 2] and mixed.weights == pytest.approx((2 / 3, 1 / 3))
+
+
+def _disagreeing_pair(offset=0.2, pixels=slice(8, 12)):
+    """Two linear models equal but for a constant offset on the last 4 of their 12 pixels: V there is
+    (offset / 2)^2 at every mu, 0 elsewhere."""
+    a, b = LinearModel(seed=0), LinearModel(seed=0)
+    b.b[pixels] += offset
+    return a, b
+
+
+def test_the_variance_is_the_members_weighted_spread_about_the_mean():
+    a, b = SmoothModel(seed=1), SmoothModel(seed=2)
+    ensemble = EnsembleModel([a, b], weights=[3.0, 1.0], variance_weight=100.0)
+    g, jac, var = ensemble.jacobian_with_variance(MU)
+    g_plain, jac_plain = ensemble.jacobian(MU)
+    torch.testing.assert_close(g, g_plain)
+    torch.testing.assert_close(jac, jac_plain)
+    ga, gb = a(MU).flatten(1), b(MU).flatten(1)
+    torch.testing.assert_close(var, 0.75 * (ga - g) ** 2 + 0.25 * (gb - g) ** 2)
+    torch.testing.assert_close(var, 0.75 * 0.25 * (ga - gb) ** 2)  # two members: w1 w2 (g1 - g2)^2
+    _, _, constant = EnsembleModel(list(_disagreeing_pair()), variance_weight=1.0).jacobian_with_variance(MU)
+    torch.testing.assert_close(constant[:, 8:], torch.full((2, 4), 0.01, dtype=torch.float64))
+    assert constant[:, :8].abs().max() < 1e-15
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.8])
+@pytest.mark.parametrize("variance_weight", [None, 0.0, 1000.0])
+def test_perception_settles_at_the_precision_weighted_least_squares_pose(variance_weight, blur):
+    """With V constant in mu the weights W = 1 / (1 + lambda B V) are fixed, so Newton's fixed point is
+    the weighted least-squares pose truth + (A^T B W B A)^-1 A^T B W B r, r = x - g(truth): the pixels
+    where the members disagree count less, by 1 / (1 + lambda V) = 1 / 11 at lambda 1000."""
+    from pixelai.image_blur import GaussianBlur
+
+    ensemble = EnsembleModel(list(_disagreeing_pair()), variance_weight=variance_weight)
+    truth = torch.tensor([[0.1, -0.05]], dtype=torch.float64)
+    residual = torch.zeros(1, 1, 3, 4, dtype=torch.float64)
+    residual.view(-1)[8:] = torch.tensor([0.05, -0.1, 0.08, 0.02], dtype=torch.float64)  # what neither draws
+    x = ensemble(truth) + residual
+    res = perceive(ensemble, x, torch.zeros(1, 2, dtype=torch.float64), PARAMS, 200, early_exit=True, tol=1e-12,
+                   method="newton", error_blur=blur)
+    smooth = GaussianBlur(blur) if blur else (lambda t: t)
+    a = ensemble.members[0].A.reshape(3, 4, 2).permute(2, 0, 1)  # the columns of A as images (2, 3, 4)
+    ba, br = smooth(a).reshape(2, 12).T, smooth(residual).reshape(12)
+    v = torch.zeros(1, 1, 3, 4, dtype=torch.float64)
+    v.view(-1)[8:] = 0.01
+    w = 1.0 / (1.0 + (variance_weight or 0.0) * smooth(v).reshape(12))
+    expected = truth + torch.linalg.solve(ba.T @ (w[:, None] * ba), ba.T @ (w * br))
+    torch.testing.assert_close(res.mu, expected, atol=1e-7, rtol=0)
+    if variance_weight and not blur:  # the weighted pose is nearer the truth than the plain one
+        plain = truth + torch.linalg.solve(ba.T @ ba, ba.T @ br)
+        assert (expected - truth).norm() < 0.5 * (plain - truth).norm()
+
+
+def test_a_bad_variance_weight_is_refused():
+    pair = list(_disagreeing_pair())
+    for bad in (-1.0, float("nan"), float("inf"), "much", True):
+        with pytest.raises(ValueError, match="variance_weight a finite number >= 0"):
+            EnsembleModel(pair, variance_weight=bad)
+    with pytest.raises(ValueError, match="two or more members"):
+        EnsembleModel(pair[:1], variance_weight=1.0)
+    ensemble = EnsembleModel(pair, variance_weight="1500")
+    assert ensemble.variance_weight == 1500.0
+    with pytest.raises(ValueError, match="method='newton'"):
+        perceive(ensemble, ensemble(MU), MU, PARAMS, 5)
+    loaded = load_ensemble(variance_weight="1500", **{"0.width": "2", "1.width": "2"})
+    assert loaded.variance_weight == 1500.0 and load_forward_model("ensemble").variance_weight is None

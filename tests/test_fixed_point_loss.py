@@ -371,3 +371,60 @@ def test_fixed_point_shift_script_takes_an_ensemble_of_decoders(monkeypatch, tmp
                        (f"0*{SHIPPED_CHECKPOINTS[1]}+{SHIPPED_CHECKPOINTS[2]}", "weights > 0")):
         with pytest.raises(ValueError, match=match):
             core_shifts(bad, cores.numpy(), views, 2.0)
+
+
+def test_pixel_weights_make_the_shift_a_weighted_least_squares_step():
+    jac = torch.randn(2, 12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    residual = torch.randn(2, 1, 3, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    weights = torch.rand(2, 1, 3, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) + 0.1
+    got = fixed_point_shift(jac, residual, damping=0.0, pixel_weights=weights)
+    w = weights.flatten(1)
+    for b in range(2):
+        expected = torch.linalg.solve(jac[b].T @ (w[b, :, None] * jac[b]), jac[b].T @ (w[b] * residual[b].flatten()))
+        torch.testing.assert_close(got[b], expected)
+    torch.testing.assert_close(fixed_point_shift(jac, residual, pixel_weights=torch.ones_like(residual)),
+                               fixed_point_shift(jac, residual))
+    with pytest.raises(ValueError, match="pixel_weights shaped like the residual"):
+        fixed_point_shift(jac, residual, pixel_weights=weights[:, :, :2])
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.8])
+def test_settle_with_a_variance_weight_ends_where_perception_of_the_ensemble_does(blur):
+    """Two nonlinear members, whose variance changes with mu: settle's weighted steps reach perceive's
+    fixed point for EnsembleModel(variance_weight), and it is not the unweighted one."""
+    from pixelai import EnsembleModel
+
+    ensemble = EnsembleModel([SmoothModel(seed=1), SmoothModel(seed=2)], variance_weight=300.0)
+    q = torch.tensor([[0.1, 0.15], [-0.1, 0.05]], dtype=torch.float64)
+    images = ensemble(q) + 0.03 * torch.linspace(-1, 1, 40, dtype=torch.float64).reshape(2, 1, 4, 5)
+    mu, _ = settle(ensemble.jacobian_with_variance, q, images, steps=40, blur=blur, variance_weight=300.0)
+    res = perceive(ensemble, images, q, PARAMS, 200, early_exit=True, tol=1e-12, clamp_to_limits=False,
+                   method="newton", error_blur=blur)
+    torch.testing.assert_close(mu, res.mu, rtol=0, atol=1e-7)
+    plain, _ = settle(ensemble.jacobian, q, images, steps=40, blur=blur)
+    assert (plain - mu).abs().max() > 1e-3
+
+
+def test_fixed_point_shift_script_gives_an_ensemble_its_variance_weight(monkeypatch):
+    """'A+B@LAMBDA': the ensemble with that variance_weight; of two copies of one decoder (V = 0) the
+    weight changes nothing."""
+    from pathlib import Path
+
+    from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, ConvDecoder
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fixed_point_shift import core_shifts, load_decoders
+
+    one, two = SHIPPED_CHECKPOINTS[1], SHIPPED_CHECKPOINTS[2]
+    assert load_decoders(f"{one}+{two}@1500").variance_weight == 1500.0
+    assert load_decoders(f"{one}+{two}").variance_weight is None
+    cores = np.array([[0.3, 0.1, 0.2, -0.8], [0.54, 0.0, 0.13, -0.7]], np.float32)
+    with torch.no_grad():
+        views = ConvDecoder.from_checkpoint(one)(torch.as_tensor(cores) + math.radians(2.0)).numpy()
+    for steps in (0, 5):
+        np.testing.assert_allclose(core_shifts(f"{one}+{one}@1500", cores, views, 2.0, steps),
+                                   core_shifts(str(one), cores, views, 2.0, steps), atol=1e-6)
+        weighted, plain = (core_shifts(f"{one}+{two}{s}", cores, views, 2.0, steps) for s in ("@1500", ""))
+        assert np.abs(weighted - plain).max() > 0.01
+    with pytest.raises(ValueError, match="variance_weight a finite number"):
+        load_decoders(f"{one}+{two}@much")
