@@ -21,6 +21,9 @@ SHIPPED_CHECKPOINTS = {1: SHIPPED_CHECKPOINT, 2: SHIPPED_CHECKPOINT.with_name("d
 # Stage w5 of the wider decoder (shipped as width 2 until stage w6): the fusion's decoder and the
 # ensemble's second member (docs/decoder_training.md).
 STAGE_W5_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_stage_w5.pt")
+# Stage w6 fine-tuned longer on more views of the hand's fingers: better at level 2, not at level 1,
+# so it ships as the ensemble's first member, not as width 2 (docs/decoder_training.md).
+FINGERS_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_fingers.pt")
 MAX_FOURIER_BANDS = 12  # 2^11 pi: periods far below a degree over any joint's range
 
 # Keys of the authors' released state_dict, in the order of this module's layers.

@@ -6,7 +6,8 @@ Unlike the fusion (pixelai.fused_model, a sum of the members' free energies), th
 single model of the image, so the engine, the benchmark and the plots treat it like any other.
 Decoders trained apart err differently at a view; their mean errs less where it matters to
 perception (docs/decoder_training.md, "An ensemble of decoders"). The registry's "ensemble"
-defaults to the two shipped wider decoders, stages w6 and w5.
+defaults to three shipped wider decoders (the fingers' fine-tuning, stages w6 and w5) with the
+variance weight below.
 
 Where the members disagree, the mean is least to be trusted. With `variance_weight` lambda
 (an extension) the ensemble also gives the members' weighted variance about their mean,
@@ -26,16 +27,24 @@ from collections.abc import Sequence
 
 import torch
 
-from .conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
+from .conv_decoder import FINGERS_CHECKPOINT, SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
 from .forward_model import ForwardModel
 from .free_energy import jacobian_forward
 from .model_members import check_members, load_members, member_floats, member_names, split_member_options
 
-DEFAULT_MEMBERS = ("decoder", "decoder")
+DEFAULT_MEMBERS = ("decoder", "decoder", "decoder")
 
 
-DEFAULT_MEMBER_OPTIONS = ({"path": str(SHIPPED_CHECKPOINTS[2])}, {"path": str(STAGE_W5_CHECKPOINT)})
-"""The default members' checkpoints: stages w6 and w5 of the wider decoder."""
+DEFAULT_MEMBER_OPTIONS = ({"path": str(FINGERS_CHECKPOINT)}, {"path": str(SHIPPED_CHECKPOINTS[2])},
+                          {"path": str(STAGE_W5_CHECKPOINT)})
+"""The default members' checkpoints: the fingers' fine-tuning of stage w6, stage w6 and stage w5 of
+the wider decoder."""
+
+DEFAULT_VARIANCE_WEIGHT = 1667.0
+"""The default members' lambda, 1 / 0.0006: 1 / sigma^2 with sigma^2 the decoders' per-pixel mean
+squared error on fresh views, so that a pixel's variance is sigma^2 + V, its precision relative to
+the paper's sigma^2 / (sigma^2 + V) (chosen on the settled shift over five trial seeds:
+docs/decoder_training.md, "The members' variance")."""
 
 
 class EnsembleModel(ForwardModel):
@@ -115,10 +124,13 @@ def load_ensemble(*, members: str | Sequence[str] = DEFAULT_MEMBERS, weights=Non
     """The registry's "ensemble": the mean of the named forward models' predictions, with `weights`
     (a sequence or an 'a,b' string; default equal) and `variance_weight` (EnsembleModel's). member_options "MEMBER.KEY": VALUE go to
     load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0, e.g.
-    {"1.path": "runs/x/best.pt"}; without any, the default members are the two shipped wider
-    decoders (stage w6, `decoder_sim_w2.pt`, and stage w5, `decoder_sim_w2_stage_w5.pt`)."""
+    {"1.path": "runs/x/best.pt"}; without any, the default members are three shipped wider
+    decoders (`decoder_sim_w2_fingers.pt`, stage w6 `decoder_sim_w2.pt` and stage w5
+    `decoder_sim_w2_stage_w5.pt`), with variance_weight DEFAULT_VARIANCE_WEIGHT unless given (0: the
+    plain mean)."""
     names = member_names(members, "ensemble")
     per_member = split_member_options(names, member_options, "ensemble", ("members", "weights", "variance_weight"))
     if tuple(names) == DEFAULT_MEMBERS and not any(per_member):
         per_member = [dict(options) for options in DEFAULT_MEMBER_OPTIONS]
+        variance_weight = DEFAULT_VARIANCE_WEIGHT if variance_weight is None else variance_weight
     return EnsembleModel(load_members(names, per_member), weights=weights, variance_weight=variance_weight)

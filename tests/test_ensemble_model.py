@@ -61,16 +61,23 @@ def test_bad_members_and_weights_are_refused():
         load_ensemble(members="decoder,ensemble")
     with pytest.raises(ValueError, match="MEMBER.KEY"):
         load_ensemble(**{"decodr.width": "2"})
-    with pytest.raises(ValueError, match="names 2 members, so give its position"):
+    with pytest.raises(ValueError, match="names 3 members, so give its position"):
         load_ensemble(**{"decoder.width": "2"})
 
 
-def test_the_registry_default_is_the_two_shipped_wider_decoders():
-    ensemble = load_forward_model("ensemble")  # stages w6 and w5
-    assert [(m.width, m.fourier_bands) for m in ensemble.members] == [(2, 4), (2, 0)]
-    assert STAGE_W5_CHECKPOINT.is_file() and ensemble.weights == (0.5, 0.5)
-    mixed = load_ensemble(weights="2,1", **{"0.path": str(SHIPPED_CHECKPOINTS[1]), "1.width": "2"})
+def test_the_registry_default_is_three_shipped_wider_decoders_with_the_variance_weight():
+    from pixelai.conv_decoder import FINGERS_CHECKPOINT
+    from pixelai.ensemble_model import DEFAULT_VARIANCE_WEIGHT
+
+    ensemble = load_forward_model("ensemble")  # the fingers' fine-tuning, stages w6 and w5
+    assert [(m.width, m.fourier_bands) for m in ensemble.members] == [(2, 4), (2, 4), (2, 0)]
+    assert FINGERS_CHECKPOINT.is_file() and STAGE_W5_CHECKPOINT.is_file()
+    assert ensemble.weights == pytest.approx((1 / 3,) * 3) and ensemble.variance_weight == DEFAULT_VARIANCE_WEIGHT
+    assert load_forward_model("ensemble", variance_weight="0").variance_weight == 0.0
+    mixed = load_ensemble(members="decoder,decoder", weights="2,1",
+                          **{"0.path": str(SHIPPED_CHECKPOINTS[1]), "1.width": "2"})
     assert [m.width for m in mixed.members] == [1, 2] and mixed.weights == pytest.approx((2 / 3, 1 / 3))
+    assert mixed.variance_weight is None  # members of one's own choosing: the plain mean unless asked
 
 
 def _disagreeing_pair(offset=0.2, pixels=slice(8, 12)):
@@ -135,5 +142,5 @@ def test_a_bad_variance_weight_is_refused():
     assert ensemble.variance_weight == 1500.0
     with pytest.raises(ValueError, match="method='newton'"):
         perceive(ensemble, ensemble(MU), MU, PARAMS, 5)
-    loaded = load_ensemble(variance_weight="1500", **{"0.width": "2", "1.width": "2"})
-    assert loaded.variance_weight == 1500.0 and load_forward_model("ensemble").variance_weight is None
+    loaded = load_ensemble(members="decoder,decoder", variance_weight="1500", **{"0.width": "2", "1.width": "2"})
+    assert loaded.variance_weight == 1500.0
