@@ -122,8 +122,8 @@ def check_variance_weight(value, members: int) -> float | None:
 def load_ensemble(*, members: str | Sequence[str] = DEFAULT_MEMBERS, weights=None, variance_weight=None,
                   **member_options) -> EnsembleModel:
     """The registry's "ensemble": the mean of the named forward models' predictions, with `weights`
-    (a sequence or an 'a,b' string; default equal) and `variance_weight` (EnsembleModel's). member_options "MEMBER.KEY": VALUE go to
-    load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0, e.g.
+    (a sequence or an 'a,b' string; default equal) and `variance_weight` (EnsembleModel's).
+    member_options "MEMBER.KEY": VALUE go to load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0, e.g.
     {"1.path": "runs/x/best.pt"}; without any, the default members are three shipped wider
     decoders (`decoder_sim_w2_fingers.pt`, stage w6 `decoder_sim_w2.pt` and stage w5
     `decoder_sim_w2_stage_w5.pt`), with variance_weight DEFAULT_VARIANCE_WEIGHT unless given (0: the

@@ -98,13 +98,14 @@ def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, 
             trial = mu + fixed_point_shift(jac, images - g.reshape(images.shape), blur=blur, damping=lam,
                                            pixel_weights=weights)
             g_new, jac_new, weights_new = evaluate(trial)
-            better = error(g_new, weights) < err
+            err_trial = error(g_new, weights)  # under the weights the step was taken with
+            better = err_trial < err
             keep = better[:, None]
             mu, g = torch.where(keep, trial, mu), torch.where(keep, g_new, g)
             jac = torch.where(keep[:, :, None], jac_new, jac)
             if weights is not None:
                 weights = torch.where(keep[:, :, None, None], weights_new, weights)
-            err = torch.where(better, error(g, weights), err)
+            err = torch.where(better, err_trial if weights is None else error(g_new, weights_new), err)
             lam = torch.where(better, lam / 3, lam * 4).clamp(1e-6, 1e6)
     return mu, jac
 
