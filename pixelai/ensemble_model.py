@@ -55,7 +55,7 @@ class EnsembleModel(ForwardModel):
     g (B, P) and dg/dmu (B, P, n), the weighted mean of the members' (each from its own jacobian
     where it has one, e.g. ConvDecoder's), for the engine's Newton updates. variance_weight: lambda
     >= 0 (1 / intensity^2) of the module docstring, or None (off: the paper's likelihood);
-    `jacobian_with_variance(mu)` adds V (B, P).
+    `jacobian_with_variance(mu)` adds V (B, P), `predict_with_variance(mu)` gives g and V alone.
     """
 
     def __init__(self, members: Sequence[ForwardModel], *, weights: Sequence[float] | str | None = None,
@@ -74,6 +74,13 @@ class EnsembleModel(ForwardModel):
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
         return sum(w * m(mu) for w, m in zip(self.weights, self.members))
+
+    def predict_with_variance(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(g (B, 1, H, W), V (B, 1, H, W)): the mean and the members' weighted variance about it at
+        mu (B, n) rad, forward passes only."""
+        predictions = [m(mu) for m in self.members]
+        g = sum(w * g_k for w, g_k in zip(self.weights, predictions))
+        return g, sum(w * (g_k - g) ** 2 for w, g_k in zip(self.weights, predictions))
 
     def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         g, jac, _ = self._members_jacobians(mu, variance=False)

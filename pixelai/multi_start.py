@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+from .ensemble_model import variance_precision
 from .image_blur import GaussianBlur
 from .perception import check_beliefs, check_images, eval_mode, sensory_form
 from .robust_likelihood import cauchy_cost, check_robust_scale
@@ -74,6 +75,17 @@ def _predicted(model, mu: torch.Tensor, blur: GaussianBlur | None, batch_size: i
     return torch.cat(parts)
 
 
+def _variance_precision(model, mu: torch.Tensor, variance_weight: float, blur: GaussianBlur | None,
+                        batch_size: int) -> torch.Tensor:
+    """(B, P) the pixel precisions 1 / (1 + lambda B V) of an ensemble with a variance weight at mu (B, n)."""
+    parts = []
+    with eval_mode(model), torch.no_grad():
+        for start in range(0, len(mu), batch_size):
+            variance = model.predict_with_variance(mu[start:start + batch_size])[1]
+            parts.append(variance_precision(variance, variance_weight, blur).reshape(len(variance), -1))
+    return torch.cat(parts)
+
+
 def _blur(error_blur: float) -> GaussianBlur | None:
     if isinstance(error_blur, bool) or not isinstance(error_blur, (int, float)) \
             or not (math.isfinite(error_blur) and error_blur >= 0):
@@ -87,7 +99,9 @@ def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, ro
     through a Gaussian low-pass of std error_blur pixels (0: none), in the model's sensory form
     (FusedModel: its likelihood's channels at the fixed precisions). NaN beliefs give NaN. With
     robust_scale c: the Cauchy free energy per pixel instead (robust_likelihood.cauchy_cost), what
-    perceive with that robust_scale lowers."""
+    perceive with that robust_scale lowers. A model with a `variance_weight` lambda (EnsembleModel's)
+    has each pixel of the blurred error weighed by its precision 1 / (1 + lambda B V) at that belief,
+    as perceive weighs it (the log-determinant of the variance left out, as perceive's steps leave it)."""
     mu = torch.as_tensor(mu)
     bad = ~torch.isfinite(mu).all(dim=1)
     safe = check_beliefs(model, torch.where(bad[:, None], torch.zeros_like(mu), mu), name="mu", clamp_to_limits=False)
@@ -95,6 +109,9 @@ def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, ro
     blur = _blur(error_blur)
     robust = check_robust_scale(robust_scale)
     e = _observed(model, x, blur) - _predicted(model, safe, blur, batch_size)
+    variance_weight = getattr(model, "variance_weight", None)
+    if variance_weight is not None:
+        e = e * _variance_precision(model, safe, variance_weight, blur, batch_size).sqrt()
     cost = e.pow(2).mean(dim=1) if robust is None else cauchy_cost(e, robust)
     return torch.where(bad, torch.full_like(e[:, 0], math.nan), cost)
 

@@ -131,6 +131,26 @@ def test_perception_settles_at_the_precision_weighted_least_squares_pose(varianc
         assert (expected - truth).norm() < 0.5 * (plain - truth).norm()
 
 
+@pytest.mark.parametrize("blur", [0.0, 0.8])
+def test_multi_start_ranks_the_beliefs_by_the_weighted_error(blur):
+    """visual_error, by which multi-start keeps a start, weighs each pixel of the blurred error by
+    1 / (1 + lambda B V) as perceive does: with V constant the weighted mean of the squared error."""
+    from pixelai.image_blur import GaussianBlur
+    from pixelai.multi_start import visual_error
+
+    plain = EnsembleModel(list(_disagreeing_pair()))
+    weighted = EnsembleModel(list(_disagreeing_pair()), variance_weight=1000.0)
+    g, variance = weighted.predict_with_variance(MU)
+    torch.testing.assert_close(g, weighted(MU))
+    torch.testing.assert_close(variance.flatten(1), weighted.jacobian_with_variance(MU)[2])
+    x = plain(torch.zeros(1, 2, dtype=torch.float64)).expand(len(MU), -1, -1, -1) + 0.03
+    smooth = GaussianBlur(blur) if blur else (lambda t: t)
+    squared = smooth(x - g) ** 2
+    w = 1.0 / (1.0 + 1000.0 * smooth(variance))
+    torch.testing.assert_close(visual_error(weighted, x, MU, error_blur=blur), (w * squared).flatten(1).mean(1))
+    torch.testing.assert_close(visual_error(plain, x, MU, error_blur=blur), squared.flatten(1).mean(1))
+
+
 def test_a_bad_variance_weight_is_refused():
     pair = list(_disagreeing_pair())
     for bad in (-1.0, float("nan"), float("inf"), "much", True):
