@@ -12,7 +12,18 @@ perception_robust_scale), at the trial's final belief and at the true pose:
 - F(truth) > F(end): the model's minimum is off (a better search would not help; the model must
   improve where the view is);
 - F(truth) <= F(end): perception stopped at a worse point than the truth, a search failure.
-A fused model is evaluated through its likelihood with its fixed precisions.
+A fused model is evaluated through its likelihood with its fixed precisions; an ensemble with a
+variance weight (pixelai.EnsembleModel) weighs each pixel by its precision 1 / (1 + lambda B V) at
+the belief scored, as perception does.
+
+The truth itself is not the model's minimum. With --settle K the trials are judged against the
+minimum nearest the truth instead, where K Levenberg-Marquardt steps from the truth settle
+(pixelai.fixed_point_loss.settle, by the same weighted objective): a trial within --near deg of it
+(every joint) ended there ('at the minimum': the error is that minimum's bias); one elsewhere
+with F(end) < F(settled) at another, lower minimum of the model ('model minimum'); one elsewhere
+with F(end) >= F(settled) in a worse basin ('search failure'). It also reports each level's MAE
+had every search failure ended at the settled minimum: what a better search could win. Use
+--threshold 1 to judge every trial with a joint more than a degree off.
 
 Per core with gross errors it lists the trials of each kind and, with --datasets (training sets
 of `pixelai make-dataset`), how many training poses lie within --radius rad of the core in every
@@ -44,6 +55,9 @@ from pixelai import load_forward_model  # noqa: E402
 from pixelai.atomic_io import atomic_path, atomic_text  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
+from pixelai.ensemble_model import variance_precision  # noqa: E402
+from pixelai.fixed_point_loss import settle  # noqa: E402
+from pixelai.free_energy import jacobian_forward  # noqa: E402
 from pixelai.image_blur import GaussianBlur  # noqa: E402
 from pixelai.perception import sensory_form  # noqa: E402
 from pixelai.robust_likelihood import cauchy_cost  # noqa: E402
@@ -53,19 +67,29 @@ from perception_error_breakdown import load_trials  # noqa: E402
 def perception_objective(model, images: torch.Tensor, mu: torch.Tensor, blur: float,
                          robust_scale: float | None = None) -> torch.Tensor:
     """|B (x - g(mu))|^2 (N,) for images (N, 1, H, W) in [0, 1] and mu (N, n) rad; B a Gaussian
-    blur of std `blur` pixels (0: none). A model with a likelihood is compared through it. With
-    robust_scale c, the Cauchy objective that perception then lowers, summed over the pixels
-    (2 sum (c^2 / 2) log(1 + e^2 / c^2), the squared error for small e)."""
+    blur of std `blur` pixels (0: none). A model with a likelihood is compared through it; one with
+    a `variance_weight` lambda (EnsembleModel's) weighs each pixel of B (x - g) by 1 / (1 + lambda B V)
+    at mu. With robust_scale c, the Cauchy objective that perception then lowers, summed over the
+    pixels (2 sum (c^2 / 2) log(1 + e^2 / c^2), the squared error for small e)."""
     module, observe = sensory_form(model)
     x = images if observe is None else observe(images)
+    variance_weight = getattr(model, "variance_weight", None)
     with torch.no_grad():
-        return _objective(x - module(mu).reshape(x.shape), blur, robust_scale)
+        if variance_weight is None:
+            return _objective(x - module(mu).reshape(x.shape), blur, robust_scale)
+        g, variance = model.predict_with_variance(mu)
+        weights = variance_precision(variance.reshape(x.shape), variance_weight, GaussianBlur(blur) if blur > 0 else None)
+        return _objective(x - g.reshape(x.shape), blur, robust_scale, weights)
 
 
-def _objective(e: torch.Tensor, blur: float, robust_scale: float | None) -> torch.Tensor:
-    """(N,) the objective of an error e (N, C, H, W): through the blur, squared or Cauchy, summed."""
+def _objective(e: torch.Tensor, blur: float, robust_scale: float | None,
+               weights: torch.Tensor | None = None) -> torch.Tensor:
+    """(N,) the objective of an error e (N, C, H, W): through the blur, weighed (pixel precisions
+    shaped like e), squared or Cauchy, summed."""
     if blur > 0:
         e = GaussianBlur(blur)(e)
+    if weights is not None:
+        e = e * weights.sqrt()
     if robust_scale is not None:
         return 2 * cauchy_cost(e, robust_scale) * e[0].numel()
     return (e.flatten(1) ** 2).sum(dim=1)
@@ -125,9 +149,27 @@ def plot_cores(path: Path, rows: list[tuple[str, np.ndarray, np.ndarray, np.ndar
         Image.open(buffer).convert("RGB").quantize(64).save(tmp, optimize=True)
 
 
-def classify(f_end: np.ndarray, f_truth: np.ndarray) -> np.ndarray:
-    """'model minimum' where the truth scores worse than the final belief, else 'search failure'."""
-    return np.where(f_truth > f_end, "model minimum", "search failure")
+def classify(f_end: np.ndarray, f_truth: np.ndarray, at_minimum: np.ndarray | None = None) -> np.ndarray:
+    """'model minimum' where the truth (or the settled minimum) scores worse than the final belief,
+    else 'search failure'; 'at the minimum' where at_minimum (a bool per trial) is set."""
+    kind = np.where(f_truth > f_end, "model minimum", "search failure")
+    return kind if at_minimum is None else np.where(at_minimum, "at the minimum", kind)
+
+
+def settled_minimum(model, images: torch.Tensor, truth: torch.Tensor, blur: float, steps: int) -> torch.Tensor:
+    """(N, n) rad: where `steps` Levenberg-Marquardt steps from the truth (N, n) rad settle on the
+    views images (N, 1, H, W) (fixed_point_loss.settle; the model's Jacobian in its own dtype, the
+    solves in float64), weighed as perception weighs it for an ensemble with a variance weight."""
+    variance_weight = getattr(model, "variance_weight", None)
+    dtype = truth.dtype
+
+    def jacobian(mu):
+        out = model.jacobian_with_variance(mu.to(dtype)) if variance_weight is not None \
+            else jacobian_forward(model, mu.to(dtype))
+        return tuple(t.double() for t in out)
+
+    settled = settle(jacobian, truth.double(), images.double(), steps=steps, blur=blur, variance_weight=variance_weight)[0]
+    return settled.to(dtype)
 
 
 def poses_near(cores: np.ndarray, poses: np.ndarray, radius: float) -> np.ndarray:
@@ -141,7 +183,7 @@ def _gross_trials(path: Path, model: str, level: int, threshold: float):
         return None
     err = np.degrees(np.abs(mu - truth))
     gross = np.isfinite(err).all(axis=1) & (err > threshold).any(axis=1)
-    return len(core), core[gross], mu[gross], truth[gross], err[gross]
+    return len(core), core[gross], mu[gross], truth[gross], err[gross], np.nanmean(err, axis=0)
 
 
 def main(argv=None) -> int:
@@ -157,13 +199,20 @@ def main(argv=None) -> int:
     ap.add_argument("--radius", type=float, default=0.1, help="rad, per joint, for --datasets (default: %(default)s)")
     ap.add_argument("--world", action="store_true",
                     help="also score the simulated NAO's own view at each final belief (module docstring)")
+    ap.add_argument("--settle", type=int, default=0, metavar="K",
+                    help="judge against the minimum K Levenberg-Marquardt steps from the truth settle at "
+                         "(module docstring; 20 reach it on the shipped decoders; default 0: the truth)")
+    ap.add_argument("--near", type=float, default=0.5,
+                    help="deg: with --settle, a trial this near the settled minimum in every joint ended there "
+                         "(default: %(default)s)")
     ap.add_argument("--out", type=Path, default=None, help="JSON output (default: RESULTS/gross_errors.json)")
     args = ap.parse_args(argv)
     for name in ("trials.csv", "trials.npz", "config.json"):
         if not (args.results / name).is_file():
             ap.error(f"Expected a benchmark results directory with {name} at {args.results}; got none")
-    if args.threshold <= 0 or args.radius <= 0:
-        ap.error(f"Expected --threshold > 0 and --radius > 0; got {args.threshold}, {args.radius}")
+    if args.threshold <= 0 or args.radius <= 0 or args.settle < 0 or not args.near > 0:
+        ap.error(f"Expected --threshold > 0, --radius > 0, --settle >= 0 and --near > 0; got {args.threshold}, "
+                 f"{args.radius}, {args.settle}, {args.near}")
 
     config = json.loads((args.results / "config.json").read_text())["config"]
     if args.model_option is None:
@@ -174,6 +223,9 @@ def main(argv=None) -> int:
             ap.error(f"Expected --model-option KEY=VALUE; got {args.model_option}")
     blur = dict(config.get("perception_blur", [])).get(args.model, 0.0)
     robust = dict(config.get("perception_robust_scale", [])).get(args.model)
+    if args.settle and robust is not None:
+        ap.error(f"Expected --settle on a run without a perception_robust_scale for {args.model} (settle lowers "
+                 f"the squared error); got {robust}")
     model = load_forward_model(args.model, **options).eval()
     trials = TrialSet.load(args.results / "trials.npz")
     near = None
@@ -188,7 +240,8 @@ def main(argv=None) -> int:
 
     report = {"results": str(args.results), "model": args.model, "options": options, "blur": blur,
               "robust_scale": robust,
-              "threshold_deg": args.threshold, "levels": {}}
+              "threshold_deg": args.threshold, "settle_steps": args.settle,
+              "near_deg": args.near if args.settle else None, "levels": {}}
     if near is not None:
         report.update(datasets=[str(p) for p in args.datasets], radius=args.radius,
                       median_poses_near_a_core=float(np.median(near)))
@@ -197,12 +250,18 @@ def main(argv=None) -> int:
         if got is None:
             print(f"level {level}: no perception trials of {args.model} in {args.results}")
             continue
-        n, core, mu, truth, err = got
+        n, core, mu, truth, err, mae = got
         images = torch.as_tensor(trials.core_images[core])
         dtype = images.dtype
         f_end = perception_objective(model, images, torch.as_tensor(mu, dtype=dtype), blur, robust).numpy()
         f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur, robust).numpy()
-        kind = classify(f_end, f_truth)
+        at_minimum = settled = None
+        if args.settle:
+            settled = settled_minimum(model, images, torch.as_tensor(truth, dtype=dtype), blur, args.settle)
+            f_truth = perception_objective(model, images, settled, blur).numpy()
+            settled = settled.double().numpy()
+            at_minimum = np.degrees(np.abs(mu - settled)).max(axis=1, initial=0.0) <= args.near
+        kind = classify(f_end, f_truth, at_minimum)
         f_world = f_world_truth = None
         if args.world:
             views_end = world_views(mu)
@@ -212,8 +271,12 @@ def main(argv=None) -> int:
         for c in np.unique(core):
             sel = core == c
             entry = {"trials": int(sel.sum()), "model_minimum": int((kind[sel] == "model minimum").sum()),
+                     "search_failure": int((kind[sel] == "search failure").sum()),
                      "mean_error_deg": np.round(err[sel].mean(axis=0), 3).tolist(),
-                     "objective_end": float(np.median(f_end[sel])), "objective_truth": float(f_truth[sel][0])}
+                     "objective_end": float(np.median(f_end[sel])),
+                     "objective_" + ("settled" if settled is not None else "truth"): float(f_truth[sel][0])}
+            if settled is not None:
+                entry["settled_error_deg"] = np.round(np.degrees(settled[sel][0] - truth[sel][0]), 3).tolist()
             if near is not None:
                 entry["poses_near"] = int(near[c])
             if f_world is not None:
@@ -230,20 +293,34 @@ def main(argv=None) -> int:
             plot = (args.out or args.results / "gross_errors.json").with_name(f"gross_errors_L{level}.png")
             plot_cores(plot, rows)
             print(f"wrote {plot}")
-        report["levels"][level] = {"trials": n, "gross": int(len(core)),
-                                   "model_minimum": int((kind == "model minimum").sum()),
-                                   "search_failure": int((kind == "search failure").sum()), "cores": per_core}
         failures = int((kind == "search failure").sum())
+        entry = {"trials": n, "gross": int(len(core)), "model_minimum": int((kind == "model minimum").sum()),
+                 "search_failure": failures, "cores": per_core}
+        if settled is not None:
+            fixed = np.where((kind == "search failure")[:, None], np.degrees(np.abs(settled - truth)), err)
+            entry.update(at_the_minimum=int(at_minimum.sum()), mae_deg=np.round(mae, 3).tolist(),
+                         mae_search_found_deg=np.round(mae + (fixed - err).sum(axis=0) / n, 3).tolist())
+        report["levels"][level] = entry
         print(f"level {level}: {len(core)} of {n} trials with a joint > {args.threshold} deg off; "
-              f"{len(core) - failures} at the model's own minimum, {failures} search failure{'s' * (failures != 1)}")
+              + (f"{entry['at_the_minimum']} at the minimum settled from the truth, " if settled is not None else "")
+              + f"{entry['model_minimum']} at another minimum of the model lower than "
+              + ("that, " if settled is not None else "the truth, ")
+              + f"{failures} search failure{'s' * (failures != 1)}")
+        if settled is not None:
+            print(f"  MAE {' / '.join(f'{v:.3f}' for v in entry['mae_deg'])} deg; had the search failures ended at "
+                  f"the settled minimum {' / '.join(f'{v:.3f}' for v in entry['mae_search_found_deg'])}")
         for c, e in per_core.items():
             dens = "" if near is None else f", {e['poses_near']} training poses near (median {np.median(near):.0f})"
             if f_world is not None:
                 dens += f", world at the end {e['objective_world_end']:.3f} vs truth {e['objective_world_truth']:.3f}"
-            print(f"  core {c:3d}: {e['trials']} trial{'s' * (e['trials'] != 1)} ({e['model_minimum']} at the model's "
-                  f"minimum), mean error "
+            ref = "settled" if settled is not None else "truth"
+            kinds = f"{e['model_minimum']} at another minimum, {e['search_failure']} search failures" \
+                if settled is not None else f"{e['model_minimum']} at the model's minimum"
+            print(f"  core {c:3d}: {e['trials']} trial{'s' * (e['trials'] != 1)} ({kinds}), mean error "
                   f"{' / '.join(f'{v:.1f}' for v in e['mean_error_deg'])} deg, objective at the end "
-                  f"{e['objective_end']:.3f} vs truth {e['objective_truth']:.3f}{dens}")
+                  f"{e['objective_end']:.3f} vs {ref} {e['objective_' + ref]:.3f}{dens}"
+                  + (f", the settled minimum off by {' / '.join(f'{v:.1f}' for v in e['settled_error_deg'])} deg"
+                     if settled is not None else ""))
     out = args.out or args.results / "gross_errors.json"
     atomic_text(out, json.dumps(report, indent=2))
     print(f"wrote {out}")

@@ -51,6 +51,31 @@ def test_objective_classification_and_density_by_hand(gross_errors):
     assert gross_errors.poses_near(cores, poses, 0.1).tolist() == [1, 2]
 
 
+def test_the_weighted_objective_and_the_settled_minimum_by_hand(gross_errors):
+    """An ensemble with a variance weight is scored as perception weighs it, and the settled minimum
+    of a linear model is its least-squares pose from the truth."""
+    from pixelai import EnsembleModel
+
+    a, b = LinearModel(seed=0), LinearModel(seed=0)
+    b.b[8:] += 0.2  # the members disagree on the last 4 pixels: V = 0.01 there
+    ensemble = EnsembleModel([a, b], variance_weight=1000.0)
+    truth = torch.tensor([[0.1, -0.2]], dtype=torch.float64)
+    x = ensemble(truth) + 0.03
+    off = truth + torch.tensor([[0.05, 0.0]], dtype=torch.float64)
+    w = torch.ones(12, dtype=torch.float64)
+    w[8:] = 1.0 / 11.0
+    by_hand = (w * ((x - ensemble(off)) ** 2).flatten()).sum().item()
+    assert gross_errors.perception_objective(ensemble, x, off, 0.0).item() == pytest.approx(by_hand, rel=1e-12)
+
+    model = LinearModel(seed=1)
+    residual = torch.linspace(-0.02, 0.03, 12, dtype=torch.float64).reshape(1, 1, 3, 4)
+    settled = gross_errors.settled_minimum(model, model(truth) + residual, truth, 0.0, 20)
+    expected = truth + torch.linalg.lstsq(model.A, residual.reshape(12, 1)).solution.T
+    torch.testing.assert_close(settled, expected, atol=1e-9, rtol=0)
+    kinds = gross_errors.classify(np.array([1.0, 2.0, 3.0]), np.array([2.0, 1.0, 1.0]), np.array([False, False, True]))
+    assert kinds.tolist() == ["model minimum", "search failure", "at the minimum"]
+
+
 def test_a_run_directory_end_to_end(gross_errors, tmp_path):
     pytest.importorskip("pybullet")
     from pixelai.benchmark import TrialConfig, build_trial_set
@@ -80,5 +105,15 @@ def test_a_run_directory_end_to_end(gross_errors, tmp_path):
     # the world's view at the truth differs from the observation by the camera noise alone; 15 deg off it is another view
     assert core["objective_world_truth"] < 0.05 * core["objective_world_end"]
     assert (tmp_path / "gross_errors_L1.png").stat().st_size > 1000
+    assert gross_errors.main(["--results", str(tmp_path), "--levels", "1", "--threshold", "1", "--settle", "20"]) == 0
+    level = json.loads((tmp_path / "gross_errors.json").read_text())["levels"]["1"]
+    # 15 deg off in ElbowRoll is another basin than the minimum settled from the truth, and a worse one
+    assert (level["gross"], level["search_failure"], level["at_the_minimum"]) == (1, 1, 0)
+    assert level["mae_deg"][3] == pytest.approx(7.5, abs=1e-3)
+    settled_off = abs(level["cores"]["0"]["settled_error_deg"][3])
+    assert settled_off < 5.0  # the decoder's own minimum, not the truth
+    assert level["mae_search_found_deg"][3] == pytest.approx(settled_off / 2, abs=2e-3)  # the other trial is exact
     with pytest.raises(SystemExit):
         gross_errors.main(["--results", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit):
+        gross_errors.main(["--results", str(tmp_path), "--settle", "-1"])
