@@ -55,6 +55,28 @@ def prior_candidates(count: int, *, seed: int, mean=NAO_GAUSSIAN_MEAN, cov=NAO_G
                      f"{MAX_DRAWS_PER_CANDIDATE * count} draws fell inside")
 
 
+def local_candidates(mu0: torch.Tensor, count: int, *, spread: float, seeds, joint_names=JOINT_NAMES) -> torch.Tensor:
+    """(B, count, n) poses (rad, mu0's dtype) near each start mu0 (B, n): mu0 + N(0, spread^2 I),
+    spread in rad, each trial's drawn by a generator seeded by its own entry of seeds (B ints, so a
+    trial's candidates do not depend on the others in its batch), clipped to JOINT_LIMITS. For a
+    start that is already near the truth (levels 1 and 2), where the prior's poses far off would find
+    the model's far minima."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"Expected count an int >= 1; got {count!r}")
+    if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not (math.isfinite(spread) and spread > 0):
+        raise ValueError(f"Expected spread > 0 (rad); got {spread!r}")
+    if mu0.ndim != 2 or mu0.shape[1] != len(joint_names):
+        raise ValueError(f"Expected mu0 of shape (B, {len(joint_names)}); got {tuple(mu0.shape)}")
+    seeds = [int(seed) for seed in seeds]
+    if len(seeds) != len(mu0):
+        raise ValueError(f"Expected one seed per start ({len(mu0)}); got {len(seeds)}")
+    offsets = np.stack([np.random.default_rng(seed).normal(0.0, spread, size=(count, len(joint_names)))
+                        for seed in seeds])
+    limits = np.array([JOINT_LIMITS.get(name, (-math.inf, math.inf)) for name in joint_names])
+    poses = np.clip(mu0.detach().cpu().double().numpy()[:, None] + offsets, limits[:, 0], limits[:, 1])
+    return torch.as_tensor(poses, dtype=mu0.dtype, device=mu0.device)
+
+
 def _observed(model, images: torch.Tensor, blur: GaussianBlur | None) -> torch.Tensor:
     """Observations (B, 1, H, W) in the model's sensory form, through the blur, flattened to (B, P)."""
     observe = sensory_form(model)[1]
@@ -118,36 +140,51 @@ def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, ro
 
 def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, count: int, *,
                   error_blur: float = 0.0, separation: float = 0.2, batch_size: int = 256) -> torch.Tensor:
-    """(B, count, n) starting beliefs (rad): mu0 (B, n) first, then the count - 1 candidates (C, n)
-    whose predicted images are nearest each observation (images (B, 1, H, W) in [0, 1]; mean
-    squared error through a low-pass of std error_blur pixels), best first, each at least
-    `separation` rad (max over the joints) from mu0 and from the ones before it. Where fewer
-    candidates are that far apart, the rest repeat the nearest of all."""
+    """(B, count, n) starting beliefs (rad): mu0 (B, n) first, then the count - 1 candidates (C, n),
+    or each trial's own (B, C, n) (local_candidates), whose predicted images are nearest each
+    observation (images (B, 1, H, W) in [0, 1]; mean squared error through a low-pass of std
+    error_blur pixels), best first, each at least `separation` rad (max over the joints) from mu0
+    and from the ones before it. Where fewer candidates are that far apart, the rest repeat the
+    nearest of all."""
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
         raise ValueError(f"Expected count an int >= 1; got {count!r}")
     if not (math.isfinite(separation) and separation >= 0):
         raise ValueError(f"Expected separation >= 0 (rad); got {separation!r}")
     mu0 = check_beliefs(model, mu0)
-    candidates = check_beliefs(model, torch.as_tensor(candidates).to(mu0), name="candidates")
-    if count > 1 and len(candidates) < count - 1:
-        raise ValueError(f"Expected at least count - 1 = {count - 1} candidates; got {len(candidates)}")
+    candidates = torch.as_tensor(candidates).to(mu0)
+    per_trial = candidates.ndim == 3
+    if per_trial and candidates.shape[0] != len(mu0):
+        raise ValueError(f"Expected per-trial candidates (B, C, n) with B = {len(mu0)}; got {tuple(candidates.shape)}")
+    flat = check_beliefs(model, candidates.reshape(-1, candidates.shape[-1]) if per_trial else candidates,
+                         name="candidates")
+    candidates = flat.reshape(candidates.shape) if per_trial else flat
+    available = candidates.shape[-2]
+    if count > 1 and available < count - 1:
+        raise ValueError(f"Expected at least count - 1 = {count - 1} candidates; got {available}")
     x = check_images(model, images, mu0)
     starts = [mu0]
     if count > 1:
         blur = _blur(error_blur)
         obs = _observed(model, x, blur).double()
-        pred = _predicted(model, candidates, blur, batch_size).double()
-        scores = (obs.pow(2).sum(1, keepdim=True) + pred.pow(2).sum(1)[None] - 2 * obs @ pred.T)  # (B, C)
-        fallback = candidates[scores.argmin(dim=1)]
+        if per_trial:
+            pred = _predicted(model, flat, blur, batch_size).double().reshape(len(mu0), available, -1)
+            scores = (pred - obs[:, None]).pow(2).sum(dim=2)  # (B, C)
+            pool = candidates
+        else:
+            pred = _predicted(model, candidates, blur, batch_size).double()
+            scores = (obs.pow(2).sum(1, keepdim=True) + pred.pow(2).sum(1)[None] - 2 * obs @ pred.T)  # (B, C)
+            pool = candidates[None].expand(len(mu0), -1, -1)
+        rows = torch.arange(len(mu0), device=mu0.device)
+        fallback = pool[rows, scores.argmin(dim=1)]
 
         def near(pose: torch.Tensor) -> torch.Tensor:  # (B, n) -> (B, C): candidates within the separation
-            return (candidates[None] - pose[:, None]).abs().amax(dim=2) < separation
+            return (pool - pose[:, None]).abs().amax(dim=2) < separation
 
         blocked = near(mu0)
         for _ in range(count - 1):
             masked = scores.masked_fill(blocked, math.inf)
             best = masked.argmin(dim=1)
-            pick = torch.where(torch.isinf(masked.gather(1, best[:, None])), fallback, candidates[best])
+            pick = torch.where(torch.isinf(masked.gather(1, best[:, None])), fallback, pool[rows, best])
             starts.append(pick)
             blocked = blocked | near(pick)
     return torch.stack(starts, dim=1)

@@ -6,6 +6,7 @@ import os
 import time
 
 import numpy as np
+import torch
 import pytest
 
 pytest.importorskip("pybullet")
@@ -314,6 +315,24 @@ def test_multi_start_and_goal_inference_are_validated_and_parse_from_the_command
         args.func(args)
     assert candidate_seed(cfg) == candidate_seed(BenchmarkConfig())  # from the trial seed alone
     assert candidate_seed(BenchmarkConfig(trials=TrialConfig(seed=1))) != candidate_seed(cfg)
+
+
+def test_local_start_candidates_come_per_trial_from_the_trial_seed():
+    from pixelai.benchmark.run import start_candidates
+    from pixelai.cli import build_parser
+    from pixelai.benchmark.cli import config_from_args
+
+    with pytest.raises(ValueError, match="perception_start_spread >= 0"):
+        BenchmarkConfig(perception_start_spread=-0.1)
+    cfg = config_from_args(build_parser().parse_args(["benchmark", "--perception-starts", "2", "--perception-candidates",
+                                                      "16", "--perception-start-spread", "0.08"]))
+    assert cfg.perception_start_spread == 0.08 and cfg.to_json()["perception_start_spread"] == 0.08
+    starts = np.array([[0.5, 0.1, 0.2, -0.6], [0.4, 0.0, -0.1, -0.8], [0.6, 0.2, 0.0, -0.5]])
+    both = start_candidates(cfg, 1, [4, 7, 9], starts)
+    assert both.shape == (3, 16, 4)
+    assert torch.equal(start_candidates(cfg, 1, [7], starts[1:2])[0], both[1])  # the chunking does not matter
+    assert not torch.equal(start_candidates(cfg, 2, [7], starts[1:2])[0], both[1])  # each level its own stream
+    assert start_candidates(BenchmarkConfig(perception_candidates=16), 1, [4], starts[:1]).shape == (16, 4)
 
 
 def test_coarse_to_fine_perception_settles_through_each_blur_in_turn():

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pixelai.constants import JOINT_LIMITS, JOINT_NAMES
-from pixelai.multi_start import best_start, prior_candidates, screen_starts, visual_error
+from pixelai.multi_start import best_start, local_candidates, prior_candidates, screen_starts, visual_error
 from tests.toy_models import TWO_JOINTS, LinearModel, WavyModel
 
 
@@ -63,6 +63,40 @@ def test_screening_keeps_the_start_and_finds_the_nearest_candidates_apart():
         screen_starts(model, images, mu0, grid[:2], 4)
     with pytest.raises(ValueError, match="candidates within the joint limits"):
         screen_starts(model, images, mu0, grid + 5.0, 2)
+
+
+def test_local_candidates_lie_around_each_start_seeded_per_trial():
+    mu0 = torch.tensor([[0.3, 0.0], [-0.5, 0.2], [2.08, -0.3]], dtype=torch.float64)
+    spread = 0.05
+    c = local_candidates(mu0, 4000, spread=spread, seeds=[1, 2, 3], joint_names=TWO_JOINTS)
+    assert c.shape == (3, 4000, 2) and c.dtype == torch.float64
+    torch.testing.assert_close(c[:2].mean(dim=1), mu0[:2], atol=0.004, rtol=0)
+    torch.testing.assert_close(c[:2].std(dim=1), torch.full((2, 2), spread, dtype=torch.float64), atol=0.003, rtol=0)
+    upper = JOINT_LIMITS["LShoulderPitch"][1]
+    assert float(c[2, :, 0].max()) <= upper and float((c[2, :, 0] == upper).double().mean()) > 0.4  # clipped at the limit
+    alone = local_candidates(mu0[1:2], 4000, spread=spread, seeds=[2], joint_names=TWO_JOINTS)
+    assert torch.equal(alone[0], c[1])  # a trial's candidates do not depend on its batch
+    assert not torch.equal(local_candidates(mu0, 8, spread=spread, seeds=[9, 2, 3], joint_names=TWO_JOINTS)[0], c[0, :8])
+    for bad in (dict(spread=0.0, seeds=[1, 2, 3]), dict(spread=float("nan"), seeds=[1, 2, 3]),
+                dict(spread=0.1, seeds=[1, 2])):
+        with pytest.raises(ValueError, match="spread|one seed per start"):
+            local_candidates(mu0, 4, joint_names=TWO_JOINTS, **bad)
+
+
+def test_screening_each_trials_own_candidates():
+    """With (B, C, n) candidates each trial picks among its own: the nearest in image, apart from its start."""
+    model = WavyModel().float()
+    truth = torch.tensor([[0.3, 0.1], [-0.4, 0.0]])
+    images = model(truth)
+    mu0 = torch.tensor([[0.0, 0.0], [0.0, 0.0]])
+    own = torch.tensor([[[0.3, 0.1], [-0.4, 0.0], [0.02, 0.0]], [[0.3, 0.1], [-0.4, 0.0], [0.02, 0.0]]])
+    own[1, 0] = torch.tensor([0.9, 0.2])  # trial 1 lacks trial 0's best guess, which it does not need
+    starts = screen_starts(model, images, mu0, own, 2, separation=0.1)
+    assert torch.equal(starts[:, 1], truth)  # [0.02, 0] is within the separation of the start
+    shared = screen_starts(model, images, mu0, own[0], 2, separation=0.1)
+    assert torch.equal(shared, starts)
+    with pytest.raises(ValueError, match="per-trial candidates"):
+        screen_starts(model, images, mu0, own[:1], 2)
 
 
 def test_best_start_skips_failed_starts():

@@ -95,6 +95,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--perception-start-separation", type=float, default=0.2, metavar="RAD",
                     help="with --perception-starts: the least distance (rad, max over the joints) of each extra "
                          "start from the test pose and from the others (default: %(default)s)")
+    ap.add_argument("--perception-start-spread", type=float, default=0.0, metavar="RAD",
+                    help="with --perception-starts: draw the --perception-candidates poses around each trial's own "
+                         "start, N(start, RAD^2), instead of from the authors' Gaussian: a local search for levels "
+                         "1 and 2 (default: 0, the Gaussian)")
     ap.add_argument("--action-goal-inference", type=per_level_count, default=0, metavar="K",
                     help="action (an extension): each trial first infers the goal's joint angles from the goal image "
                          "by perception with K starts (multi-start when K > 1, as --perception-starts) and drives "
@@ -198,6 +202,7 @@ def config_from_args(args):
                            perception_blur=blur, perception_coarse_blur=coarse, perception_robust_scale=robust,
                            perception_starts=args.perception_starts, perception_candidates=args.perception_candidates,
                            perception_start_separation=args.perception_start_separation,
+                           perception_start_spread=args.perception_start_spread,
                            action_goal_inference=args.action_goal_inference, action_goal_tol=args.action_goal_tol,
                            action_patience=args.action_patience,
                            action_stall_window=args.action_stall_window, action_stall_tol=args.action_stall_tol,

@@ -28,7 +28,7 @@ from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit, uncommitted_changes
 from ..robust_likelihood import check_robust_scale
 from ..inference_params import LEVELS, nonnegative, nonnegative_int
-from ..multi_start import prior_candidates
+from ..multi_start import local_candidates, prior_candidates
 from ..registry import load_forward_model
 from .metrics import abs_error_deg, per_joint, summarise_action, summarise_goal_inference, summarise_perception
 from .params import benchmark_params
@@ -96,7 +96,11 @@ class BenchmarkConfig:
     trial starts from its test pose and from perception_starts - 1 more poses, screened from
     perception_candidates poses of the authors' Gaussian (drawn from a stream of the trial seed, the
     same for every chunk and level) and at least perception_start_separation rad apart (max over
-    the joints); it keeps the start whose final belief has the lowest visual error. 1 (default):
+    the joints); it keeps the start whose final belief has the lowest visual error. With
+    perception_start_spread s > 0 (rad) the candidates are instead perception_candidates poses
+    drawn around each trial's own start, N(start, s^2 I) (pixelai.multi_start.local_candidates,
+    from a stream of the trial seed, level and trial): a local search for a start already near the
+    truth, as at levels 1 and 2. 1 (default):
     the test pose alone, the paper's perception. The action's re-perception does not use it. An
     int for every level, or three ints, one per level (1, 2, 3): (1, 1, 4) keeps the paper's
     perception at levels 1 and 2, where the nearest minimum is the one sought, and searches at 3.
@@ -146,6 +150,7 @@ class BenchmarkConfig:
     perception_starts: int | tuple[int, int, int] = 1
     perception_candidates: int = 1000
     perception_start_separation: float = 0.2
+    perception_start_spread: float = 0.0
     action_goal_inference: int | tuple[int, int, int] = 0
     action_goal_tol: float = 0.05
     action_patience: int = 30
@@ -231,6 +236,8 @@ class BenchmarkConfig:
         self._resolve_per_level("perception_starts", 1)
         object.__setattr__(self, "perception_start_separation",
                            nonnegative(self.perception_start_separation, "perception_start_separation", "rad"))
+        object.__setattr__(self, "perception_start_spread",
+                           nonnegative(self.perception_start_spread, "perception_start_spread", "rad"))
         self._resolve_per_level("action_goal_inference", 0)
         if any(self.goal_inference_for(level) for level in LEVELS) and not newton_goal:
             raise ValueError("Expected action_goal_inference only with method 'newton' and action_error 'goal'; got "
@@ -340,7 +347,8 @@ ADDED_SETTINGS = {"action_ridge": 0.0, "action_trust_window": 0, "action_blur": 
                   "noise_streams": "chunk",
                   "action_patience": 30, "action_stall_window": 0, "action_stall_tol": 0.02, "perception_blur": [],
                   "perception_coarse_blur": [], "perception_robust_scale": [], "perception_starts": 1,
-                  "perception_candidates": 1000, "perception_start_separation": 0.2, "action_goal_inference": 0,
+                  "perception_candidates": 1000, "perception_start_separation": 0.2, "perception_start_spread": 0.0,
+                  "action_goal_inference": 0,
                   "action_goal_tol": 0.05}
 """BenchmarkConfig fields added after results were first recorded, with the value those runs had."""
 
@@ -412,6 +420,18 @@ def candidate_seed(cfg: BenchmarkConfig) -> int:
     return int(np.random.SeedSequence([cfg.trials.seed], spawn_key=(2,)).generate_state(1)[0])
 
 
+def start_candidates(cfg: BenchmarkConfig, level: int, rows, starts: np.ndarray) -> torch.Tensor:
+    """The multi-start's candidates for a chunk's trials (rows, their starts (B, n) rad): the
+    prior's (C, n), or with perception_start_spread each trial's own (B, C, n) around its start,
+    from a stream of the trial seed, level and trial."""
+    if not cfg.perception_start_spread:
+        return prior_candidates(cfg.perception_candidates, seed=candidate_seed(cfg))
+    seeds = [int(np.random.SeedSequence([cfg.trials.seed, level, int(row)], spawn_key=(3,)).generate_state(1)[0])
+             for row in rows]
+    return local_candidates(torch.as_tensor(starts, dtype=torch.float32), cfg.perception_candidates,
+                            spread=cfg.perception_start_spread, seeds=seeds)
+
+
 def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
     target, starts = trials.trials(level)
     target, starts = target[rows], starts[rows]
@@ -425,8 +445,7 @@ def _run_chunk(model, name, task, level, cfg, trials, chunk, rows, world):
                               cfg.perception_steps, early_exit=cfg.early_exit, method=cfg.method,
                               error_blur=cfg.perception_blur_for(name), coarse_blur=cfg.coarse_blur_for(name),
                               robust_scale=cfg.robust_scale_for(name), starts=count,
-                              candidates=prior_candidates(cfg.perception_candidates,
-                                                          seed=candidate_seed(cfg)) if count > 1 else None,
+                              candidates=start_candidates(cfg, level, rows, starts) if count > 1 else None,
                               separation=cfg.perception_start_separation, device=cfg.device)
 
     goal_mu = None
