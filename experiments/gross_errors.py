@@ -254,13 +254,14 @@ def main(argv=None) -> int:
         images = torch.as_tensor(trials.core_images[core])
         dtype = images.dtype
         f_end = perception_objective(model, images, torch.as_tensor(mu, dtype=dtype), blur, robust).numpy()
-        f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur, robust).numpy()
         at_minimum = settled = None
-        if args.settle:
+        if args.settle:  # f_truth: the objective at the reference, the truth or the minimum settled from it
             settled = settled_minimum(model, images, torch.as_tensor(truth, dtype=dtype), blur, args.settle)
             f_truth = perception_objective(model, images, settled, blur).numpy()
             settled = settled.double().numpy()
             at_minimum = np.degrees(np.abs(mu - settled)).max(axis=1, initial=0.0) <= args.near
+        else:
+            f_truth = perception_objective(model, images, torch.as_tensor(truth, dtype=dtype), blur, robust).numpy()
         kind = classify(f_end, f_truth, at_minimum)
         f_world = f_world_truth = None
         if args.world:

@@ -96,16 +96,16 @@ class BenchmarkConfig:
     trial starts from its test pose and from perception_starts - 1 more poses, screened from
     perception_candidates poses of the authors' Gaussian (drawn from a stream of the trial seed, the
     same for every chunk and level) and at least perception_start_separation rad apart (max over
-    the joints); it keeps the start whose final belief has the lowest visual error. With
-    perception_start_spread s > 0 (rad) the candidates are instead perception_candidates poses
-    drawn around each trial's own start, N(start, s^2 I) (pixelai.multi_start.local_candidates,
-    from a stream of the trial seed, level and trial): a local search for a start already near the
-    truth, as at levels 1 and 2. 1 (default):
+    the joints); it keeps the start whose final belief has the lowest visual error. 1 (default):
     the test pose alone, the paper's perception. The action's re-perception does not use it. An
     int for every level, or three ints, one per level (1, 2, 3): (1, 1, 4) keeps the paper's
     perception at levels 1 and 2, where the nearest minimum is the one sought, and searches at 3.
     Three ints that agree at the levels run are kept as that one int (with levels (3,), (1, 1, 4)
     is 4), so equal settings record and resume alike.
+    perception_start_spread: with s > 0 (rad) the multi-start's candidates are instead
+    perception_candidates poses drawn around each trial's own start, N(start, s^2 I)
+    (pixelai.multi_start.local_candidates, from a stream of the trial seed, level and trial): a
+    local search for a start already near the truth, as at levels 1 and 2. 0 (default): the prior's.
     action_goal_inference: an extension for the action: with K >= 1 each action trial first infers
     the goal's joint angles from the goal image by the model's perception (as the perception task
     runs it, from the trial's start, K starts: multi-start when K > 1, perception_candidates and
