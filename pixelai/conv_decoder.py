@@ -16,11 +16,14 @@ from .forward_model import ForwardModel
 ARCHITECTURE = "pixelai.ConvDecoder"
 ARCHITECTURE_VERSION = 1
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "decoder_sim.pt"
-# The shipped checkpoints by width: 1 is the released architecture, 2 the same trained wider.
+# The shipped checkpoints by width: 1 is the released architecture (stage 6), 2 the same trained
+# wider (stage w7: the fingers' fine-tuning below, trained on at a lower learning rate).
 SHIPPED_CHECKPOINTS = {1: SHIPPED_CHECKPOINT, 2: SHIPPED_CHECKPOINT.with_name("decoder_sim_w2.pt")}
 # Stage w5 of the wider decoder (shipped as width 2 until stage w6): the fusion's decoder and the
-# ensemble's second member (docs/decoder_training.md).
+# ensemble's third member (docs/decoder_training.md).
 STAGE_W5_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_stage_w5.pt")
+# Stage w6 (shipped as width 2 until stage w7): the ensemble's second member.
+STAGE_W6_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_stage_w6.pt")
 # Stage w6 fine-tuned longer on more views of the hand's fingers: better at level 2, not at level 1,
 # so it ships as the ensemble's first member, not as width 2 (docs/decoder_training.md).
 FINGERS_CHECKPOINT = SHIPPED_CHECKPOINT.with_name("decoder_sim_w2_fingers.pt")

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 
 import torch
 
-from .conv_decoder import FINGERS_CHECKPOINT, SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
+from .conv_decoder import FINGERS_CHECKPOINT, STAGE_W5_CHECKPOINT, STAGE_W6_CHECKPOINT
 from .forward_model import ForwardModel
 from .free_energy import jacobian_forward
 from .model_members import check_members, load_members, member_floats, member_names, split_member_options
@@ -35,7 +35,7 @@ from .model_members import check_members, load_members, member_floats, member_na
 DEFAULT_MEMBERS = ("decoder", "decoder", "decoder")
 
 
-DEFAULT_MEMBER_OPTIONS = ({"path": str(FINGERS_CHECKPOINT)}, {"path": str(SHIPPED_CHECKPOINTS[2])},
+DEFAULT_MEMBER_OPTIONS = ({"path": str(FINGERS_CHECKPOINT)}, {"path": str(STAGE_W6_CHECKPOINT)},
                           {"path": str(STAGE_W5_CHECKPOINT)})
 """The default members' checkpoints: the fingers' fine-tuning of stage w6, stage w6 and stage w5 of
 the wider decoder."""
@@ -132,7 +132,7 @@ def load_ensemble(*, members: str | Sequence[str] = DEFAULT_MEMBERS, weights=Non
     (a sequence or an 'a,b' string; default equal) and `variance_weight` (EnsembleModel's).
     member_options "MEMBER.KEY": VALUE go to load_forward_model(NAME, KEY=VALUE), MEMBER a member's name or its position from 0, e.g.
     {"1.path": "runs/x/best.pt"}; without any, the default members are three shipped wider
-    decoders (`decoder_sim_w2_fingers.pt`, stage w6 `decoder_sim_w2.pt` and stage w5
+    decoders (`decoder_sim_w2_fingers.pt`, stage w6 `decoder_sim_w2_stage_w6.pt` and stage w5
     `decoder_sim_w2_stage_w5.pt`), with variance_weight DEFAULT_VARIANCE_WEIGHT unless given (0: the
     plain mean)."""
     names = member_names(members, "ensemble")

@@ -242,12 +242,15 @@ def test_bad_construction_and_inputs():
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
 
 
-SHIPPED_MAX_TEST_MSE = {1: 0.00075, 2: 0.00066}
+SHIPPED_MAX_TEST_MSE = {1: 0.00075, 2: 0.00068}
 """The shipped checkpoints' held-out MSE bounds. Width 1 (stage 6) recorded 0.000712 on the
 held-out 5 % of the 144000 samples of stage w3 after 11000 steps from stage 5
 (training/decoder_width1_144000_lowcov; stage 5 0.000836 on the held-out 5 % of its own 108000,
 training/decoder_108000_authors; stage 1 0.001495 on the paper's recipe, the authors' figure is
-0.0015). Width 2 (stage w6) recorded 0.000631 on the held-out 5 % of the 144000 samples it was
+0.0015). Width 2 (stage w7) recorded 0.000670 on the held-out 5 % of the 180000 samples of the
+fingers' fine-tuning, 72000 of them the fingers' views (training/decoder_width2_fingers3; that
+fine-tuning itself 0.000687 on the same split, training/decoder_width2_fingers2). Stage w6 before it
+recorded 0.000631 on the held-out 5 % of the 144000 samples it was
 fine-tuned on, a quarter of them views of the Gaussian's tail where the hand shows its fingers
 (ElbowYaw below -0.6 rad, where every decoder errs most; training/decoder_width2_fingers); stage w5
 before it 0.000545 on the held-out 5 % of the 108000 samples it was fine-tuned on with the
@@ -266,12 +269,12 @@ def test_shipped_checkpoint_quality(width):
     assert "data_seed" in meta and "dataset_provenance" in meta
 
 
-@pytest.mark.parametrize("width, max_mean, max_median", [(1, 0.00095, 0.0007), (2, 0.0007, 0.0005)])
+@pytest.mark.parametrize("width, max_mean, max_median", [(1, 0.00095, 0.0007), (2, 0.00065, 0.0005)])
 def test_shipped_checkpoint_predicts_the_world(monkeypatch, width, max_mean, max_median):
     """On fresh seeded poses from the authors' Gaussian (the benchmark's cores), the shipped
     decoders' mean squared error against the world's observations is 0.00089 (median 0.00063;
     the earlier stages: 0.0018 / 0.0012, 0.00131 / 0.00092, 0.00114 / 0.00081, 0.00102 / 0.00073,
-    0.00099 / 0.00066) at width 1 and 0.00061 (median 0.00045; stages w5, w4, w3 and w2 before it: 0.00069 / 0.00049, 0.00069 / 0.00050,
+    0.00099 / 0.00066) at width 1 and 0.00057 (median 0.00045; stages w6, w5, w4, w3 and w2 before it: 0.00061 / 0.00045, 0.00069 / 0.00049, 0.00069 / 0.00050,
     0.00073 / 0.00052, 0.00079 / 0.00058) at width 2 (README)."""
     pytest.importorskip("pybullet")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from pixelai import InferenceParams, load_forward_model, perceive
-from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT
+from pixelai.conv_decoder import SHIPPED_CHECKPOINTS, STAGE_W5_CHECKPOINT, STAGE_W6_CHECKPOINT, ConvDecoder
 from pixelai import EnsembleModel
 from pixelai.ensemble_model import load_ensemble
 from pixelai.free_energy import jacobian_forward
@@ -71,7 +71,9 @@ def test_the_registry_default_is_three_shipped_wider_decoders_with_the_variance_
 
     ensemble = load_forward_model("ensemble")  # the fingers' fine-tuning, stages w6 and w5
     assert [(m.width, m.fourier_bands) for m in ensemble.members] == [(2, 4), (2, 4), (2, 0)]
-    assert FINGERS_CHECKPOINT.is_file() and STAGE_W5_CHECKPOINT.is_file()
+    assert FINGERS_CHECKPOINT.is_file() and STAGE_W6_CHECKPOINT.is_file() and STAGE_W5_CHECKPOINT.is_file()
+    mu = torch.tensor([[0.54, 0.0, 0.13, -0.70]])  # stage w6 stays the second member though width 2 is stage w7
+    torch.testing.assert_close(ensemble.members[1](mu), ConvDecoder.from_checkpoint(STAGE_W6_CHECKPOINT)(mu))
     assert ensemble.weights == pytest.approx((1 / 3,) * 3) and ensemble.variance_weight == DEFAULT_VARIANCE_WEIGHT
     assert load_forward_model("ensemble", variance_weight="0").variance_weight == 0.0
     mixed = load_ensemble(members="decoder,decoder", weights="2,1",
