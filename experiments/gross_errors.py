@@ -55,10 +55,10 @@ from pixelai import load_forward_model  # noqa: E402
 from pixelai.atomic_io import atomic_path, atomic_text  # noqa: E402
 from pixelai.constants import JOINT_NAMES  # noqa: E402
 from pixelai.benchmark.trials import TrialSet  # noqa: E402
-from pixelai.ensemble_model import variance_precision  # noqa: E402
 from pixelai.fixed_point_loss import settle  # noqa: E402
 from pixelai.free_energy import jacobian_forward  # noqa: E402
 from pixelai.image_blur import GaussianBlur  # noqa: E402
+from pixelai.multi_start import visual_error  # noqa: E402
 from pixelai.perception import sensory_form  # noqa: E402
 from pixelai.robust_likelihood import cauchy_cost  # noqa: E402
 from perception_error_breakdown import load_trials  # noqa: E402
@@ -70,26 +70,20 @@ def perception_objective(model, images: torch.Tensor, mu: torch.Tensor, blur: fl
     blur of std `blur` pixels (0: none). A model with a likelihood is compared through it; one with
     a `variance_weight` lambda (EnsembleModel's) weighs each pixel of B (x - g) by 1 / (1 + lambda B V)
     at mu. With robust_scale c, the Cauchy objective that perception then lowers, summed over the
-    pixels (2 sum (c^2 / 2) log(1 + e^2 / c^2), the squared error for small e)."""
-    module, observe = sensory_form(model)
-    x = images if observe is None else observe(images)
-    variance_weight = getattr(model, "variance_weight", None)
+    pixels (2 sum (c^2 / 2) log(1 + e^2 / c^2), the squared error for small e). It is
+    multi_start.visual_error, the same objective as a mean per pixel, summed instead."""
+    _, observe = sensory_form(model)
+    pixels = (images if observe is None else observe(images))[0].numel()
     with torch.no_grad():
-        if variance_weight is None:
-            return _objective(x - module(mu).reshape(x.shape), blur, robust_scale)
-        g, variance = model.predict_with_variance(mu)
-        weights = variance_precision(variance.reshape(x.shape), variance_weight, GaussianBlur(blur) if blur > 0 else None)
-        return _objective(x - g.reshape(x.shape), blur, robust_scale, weights)
+        mean = visual_error(model, images, mu, error_blur=blur, robust_scale=robust_scale)
+    return mean * pixels * (1 if robust_scale is None else 2)
 
 
-def _objective(e: torch.Tensor, blur: float, robust_scale: float | None,
-               weights: torch.Tensor | None = None) -> torch.Tensor:
-    """(N,) the objective of an error e (N, C, H, W): through the blur, weighed (pixel precisions
-    shaped like e), squared or Cauchy, summed."""
+def _objective(e: torch.Tensor, blur: float, robust_scale: float | None) -> torch.Tensor:
+    """(N,) perception_objective's score of an error e (N, C, H, W): through the blur, squared or
+    Cauchy, summed."""
     if blur > 0:
         e = GaussianBlur(blur)(e)
-    if weights is not None:
-        e = e * weights.sqrt()
     if robust_scale is not None:
         return 2 * cauchy_cost(e, robust_scale) * e[0].numel()
     return (e.flatten(1) ** 2).sum(dim=1)
