@@ -74,7 +74,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--perception-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="the std (pixels) of the Gaussian low-pass through which perception sees its prediction "
                          "error (see pixelai.perceive's error_blur): one value for every model, or MODEL=PIXELS "
-                         "pairs (0: off; default: decoder=2, the others off)")
+                         "pairs (0: off; default: decoder=2 and ensemble=2, the others off)")
     ap.add_argument("--perception-coarse-blur", nargs="+", default=None, metavar="PIXELS|MODEL=PIXELS",
                     help="coarse to fine: perception first settles through a low-pass of this std (pixels), then "
                          "through --perception-blur's; one value for every model or MODEL=PIXELS pairs (0: off; "
