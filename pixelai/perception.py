@@ -224,7 +224,7 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
         1 / (1 + e^2 / c^2) at the current belief and accepts a step only if it lowers the Cauchy
         free energy, so pixels the model cannot fit (|e| >> c) stop pulling the belief (for a
         model with a likelihood, e is its channels' error).
-    A model with a `variance_weight` lambda (EnsembleModel's, an extension; newton only) gives its
+    A model with a `variance_weight` lambda > 0 (EnsembleModel's, an extension; newton only) gives its
     predictive variance V (B, P) with `jacobian_with_variance`, and each Newton step weighs the
     pixels of the (blurred) error by the precision 1 / (1 + lambda B V) at the current belief,
     held fixed within the step (its acceptance compares the errors so weighed; with robust_scale
@@ -258,8 +258,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     if observe is not None:
         x_all = observe(x_all)
     variance_weight = getattr(model, "variance_weight", None)
-    if variance_weight is not None and method != "newton":
-        raise ValueError(f"Expected method='newton' for a model with a variance_weight; got method={method!r}")
+    if variance_weight and method != "newton":  # 0 weighs every pixel 1: the plain mean, either method
+        raise ValueError(f"Expected method='newton' for a model with a variance_weight above 0; got "
+                         f"method={method!r} with variance_weight={variance_weight!r}")
     reweigh = model.channel_weights if getattr(model, "adapt_precisions", False) else None
     if reweigh is not None and method != "newton":
         raise ValueError(f"Expected method='newton' for a model that adapts its precisions; got method={method!r}")

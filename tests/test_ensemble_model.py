@@ -164,5 +164,16 @@ def test_a_bad_variance_weight_is_refused():
     assert ensemble.variance_weight == 1500.0
     with pytest.raises(ValueError, match="method='newton'"):
         perceive(ensemble, ensemble(MU), MU, PARAMS, 5)
+    with pytest.raises(ValueError, match="method='newton'"):
+        perceive(ensemble, ensemble(MU), MU, PARAMS, 5, method="gradient")
     loaded = load_ensemble(members="decoder,decoder", variance_weight="1500", **{"0.width": "2", "1.width": "2"})
     assert loaded.variance_weight == 1500.0
+
+
+def test_a_zero_variance_weight_is_the_plain_mean_for_the_gradient_method_too():
+    pair = list(_disagreeing_pair())
+    zero, plain = EnsembleModel(pair, variance_weight=0.0), EnsembleModel(pair)
+    x = plain(MU + 0.05)
+    a, b = perceive(zero, x, MU, PARAMS, 20), perceive(plain, x, MU, PARAMS, 20)
+    assert (a.mu - MU).abs().max() > 1e-4  # it moved
+    torch.testing.assert_close(a.mu, b.mu)
