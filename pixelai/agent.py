@@ -24,8 +24,8 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
 from .inference_params import InferenceParams, nonnegative, nonnegative_int
-from .perception import (DivergenceError, check_beliefs, check_images, check_prediction, divergence_message,
-                         eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
+from .perception import (DivergenceError, check_beliefs, check_images, check_model, check_prediction,
+                         divergence_message, eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 
 
 @dataclass
@@ -222,6 +222,7 @@ class ActiveInferenceAgent:
         self.method = method
         self.jacobian_tol = jacobian_tol
         self.max_step = max_step
+        check_model(model)
         self.model = model
         self._engine, self._observe = sensory_form(model)
         self.params = params
@@ -585,6 +586,11 @@ def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"Expected steps as an int >= 1; got {steps!r}")
     batch, n = len(worlds), len(agent.model.joint_names)
+    for world in worlds:  # a world that names its joints (NaoWorld does) must name the model's, in its order
+        names = getattr(world, "joint_names", None)
+        if names is not None and tuple(names) != tuple(agent.model.joint_names):
+            raise ValueError(f"Expected worlds with the model's joints {tuple(agent.model.joint_names)}; got "
+                             f"{type(world).__name__} with {tuple(names)}")
     q0 = _batch_array(q0, batch, n, "q0")
     goal_q, goal_images = None, None
     if goal is not None:
@@ -595,6 +601,8 @@ def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *
         else:
             goal_images = np.asarray(goal.detach().cpu() if isinstance(goal, torch.Tensor) else goal)
             goal_images = goal_images[None] if goal_images.ndim == 3 else goal_images
+    if mu0 is not None and isinstance(mu0, torch.Tensor) and (mu0.ndim != 2 or mu0.shape[0] != batch):
+        raise ValueError(f"Expected mu0 of shape (B={batch}, {n}), one belief per world; got shape {tuple(mu0.shape)}")
     obs = np.stack([w.reset(q) for w, q in zip(worlds, q0)])
     if mu0 is None:
         device = getattr(agent.model, "device", torch.device("cpu"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -246,8 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """The `pixelai` command. Bad input (a ValueError or a missing file) ends it with its message, not
+    a traceback; PIXELAI_TRACEBACK=1 shows the traceback too."""
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        if os.environ.get("PIXELAI_TRACEBACK") == "1":
+            raise
+        raise SystemExit(f"error: {err}") from None
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -248,17 +249,23 @@ class ConvDecoder(ForwardModel):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"Expected a ConvDecoder checkpoint at {path}; got no file")
-        blob = torch.load(path, map_location=map_location, weights_only=True)
+        blob = _load_weights(path, map_location, "a PixelAI ConvDecoder checkpoint (ConvDecoder.save)")
         if not (isinstance(blob, dict) and "metadata" in blob and "state_dict" in blob):
             raise ValueError(f"Expected a PixelAI checkpoint with 'metadata' and 'state_dict' in {path}; got "
                              f"{sorted(blob)[:6] if isinstance(blob, dict) else type(blob).__name__} "
                              "(for the authors' weights use ConvDecoder.from_reference)")
         meta = blob["metadata"]
+        if not isinstance(meta, dict):
+            raise ValueError(f"Expected the metadata of {path} a dict; got {type(meta).__name__}")
         if meta.get("architecture") != ARCHITECTURE or meta.get("version") != ARCHITECTURE_VERSION:
             raise ValueError(f"Expected architecture {ARCHITECTURE} version {ARCHITECTURE_VERSION} in {path}; got "
                              f"{meta.get('architecture')} version {meta.get('version')}")
         if tuple(meta.get("image_shape", ())) != IMAGE_SHAPE:
             raise ValueError(f"Expected image shape {IMAGE_SHAPE} in {path}; got {meta.get('image_shape')}")
+        missing = [key for key in ("joint_min", "joint_max", "joint_names") if key not in meta]
+        if missing:
+            raise ValueError(f"Expected joint_min, joint_max and joint_names in the metadata of {path}; got "
+                             f"none for {missing}")
         model = cls(meta["joint_min"], meta["joint_max"], joint_names=tuple(meta["joint_names"]),
                     dropout=meta.get("dropout", 0.15), width=int(meta.get("width", 1)),
                     fourier_bands=int(meta.get("fourier_bands", 0)))
@@ -277,7 +284,7 @@ class ConvDecoder(ForwardModel):
         if rng.shape != (2, len(JOINT_NAMES)):
             raise ValueError(f"Expected a 2x{len(JOINT_NAMES)} data range (row 0 max, row 1 min) in "
                              f"{data_range_path}; got shape {rng.shape}")
-        state = torch.load(weights_path, map_location=map_location, weights_only=True)
+        state = _load_weights(weights_path, map_location, "the authors' decoder state_dict")
         if not isinstance(state, dict):
             raise ValueError(f"Expected a state_dict in {weights_path}; got {type(state).__name__}")
         expected = {f"{k}.{p}" for k in _REFERENCE_KEYS for p in ("weight", "bias")}
@@ -288,6 +295,17 @@ class ConvDecoder(ForwardModel):
         _load_state(model, state, str(weights_path), strict_buffers=False)
         model.metadata = {"source": "reference", "weights": str(weights_path)}
         return model.eval()
+
+
+def _load_weights(path, map_location, expected: str):
+    """torch.load(weights_only=True), with a file that is no torch checkpoint (or holds pickled code)
+    refused as not `expected`."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, ValueError) as exc:
+        raise ValueError(f"Expected {expected} in {path}; got a file that torch.load(weights_only=True) "
+                         f"refuses ({type(exc).__name__}: not a torch checkpoint, or one holding more than "
+                         "tensors and plain data)") from exc
 
 
 def _subpixel_kernel(weight: torch.Tensor) -> torch.Tensor:

@@ -22,7 +22,10 @@ shipped decoder (benchmark issue).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, fields, replace
+
+import numpy as np
 
 from .constants import JOINT_LIMITS, JOINT_NAMES
 
@@ -87,7 +90,7 @@ class InferenceParams:
             if f.name not in rules or (f.name == "error_threshold" and self.error_threshold is None):
                 continue
             value = getattr(self, f.name)
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            ok = is_real(value) and math.isfinite(value)
             if ok:
                 ok = value > 0 if rules[f.name] == "> 0" else value >= 0
             if not ok:
@@ -125,16 +128,26 @@ class InferenceParams:
 
 def nonnegative(value, name: str, unit: str) -> float:
     """value as a float if it is a finite real >= 0 (not a bool); else ValueError naming it."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+    if not is_real(value) or not (math.isfinite(value) and value >= 0):
         raise ValueError(f"Expected {name} >= 0 ({unit}); got {value!r}")
     return float(value)
 
 
 def nonnegative_int(value, name: str, unit: str) -> int:
     """value if it is an int >= 0 (not a bool); else ValueError naming it."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+    if not is_int(value) or value < 0:
         raise ValueError(f"Expected {name} an int >= 0 ({unit}); got {value!r}")
-    return value
+    return int(value)
+
+
+def is_real(value) -> bool:
+    """A real number, Python's or numpy's (np.float32(2.0) is one), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def is_int(value) -> bool:
+    """An integer, Python's or numpy's (np.int64(5) is one), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
 
 
 def _check_task_level(task, level) -> None:

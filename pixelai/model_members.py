@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 
 def member_names(members: str | Sequence[str], composite: str) -> list[str]:
@@ -48,6 +48,9 @@ def check_members(members) -> list:
     joint_names and image_shape."""
     from .forward_model import ForwardModel
 
+    if isinstance(members, (ForwardModel, str)) or not isinstance(members, Iterable):
+        raise ValueError(f"Expected a sequence of pixelai.ForwardModel members (one model in a list: [model]); "
+                         f"got {type(members).__name__}")
     members = list(members)
     if not members or not all(isinstance(m, ForwardModel) for m in members):
         raise ValueError(f"Expected one or more pixelai.ForwardModel members; got "

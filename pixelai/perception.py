@@ -28,8 +28,9 @@ from .constants import JOINT_LIMITS
 from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, jacobian_forward, laplace_newton_step,
                           mean_squared, perception_term, predict_with_graph, prediction_error, to_normalized)
 from .ensemble_model import variance_precision
+from .forward_model import ForwardModel
 from .image_blur import GaussianBlur
-from .inference_params import GRADIENT_SPACES, InferenceParams
+from .inference_params import GRADIENT_SPACES, InferenceParams, is_int, is_real
 from .robust_likelihood import cauchy_cost, cauchy_weights, check_robust_scale
 
 LIMIT_SLACK = 1e-6
@@ -68,8 +69,16 @@ class PerceptionResult:
 
 
 # -- validation shared with the agent ----------------------------------------------------------
+def check_model(model) -> None:
+    """ValueError unless `model` is a pixelai.ForwardModel (a name is not one: load it first)."""
+    if not isinstance(model, ForwardModel):
+        hint = f" (load it with pixelai.load_forward_model({model!r}))" if isinstance(model, str) else ""
+        raise ValueError(f"Expected a pixelai.ForwardModel{hint}; got {type(model).__name__}")
+
+
 def check_beliefs(model, mu, *, name: str = "mu0", clamp_to_limits: bool = True) -> torch.Tensor:
     """Validate a (B, n) belief for `model` (finite float tensor, within limits when clamping)."""
+    check_model(model)
     n = len(model.joint_names)
     if not isinstance(mu, torch.Tensor):
         raise ValueError(f"Expected {name} as a torch.Tensor (B, {n}) in rad; got {type(mu).__name__}")
@@ -234,11 +243,12 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     """
     if not isinstance(params, InferenceParams):
         raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+    if not is_int(steps) or steps < 1:
         raise ValueError(f"Expected steps as an int >= 1; got {steps!r}")
-    bad_patience = isinstance(patience, bool) or not isinstance(patience, int) or patience < 1
-    if not (math.isfinite(tol) and tol > 0) or bad_patience:
+    bad_patience = not is_int(patience) or patience < 1
+    if not (is_real(tol) and math.isfinite(tol) and tol > 0) or bad_patience:
         raise ValueError(f"Expected tol > 0 (rad) and patience an int >= 1; got {tol!r}, {patience!r}")
+    steps, patience, tol = int(steps), int(patience), float(tol)
     if method not in METHODS:
         raise ValueError(f"Expected method in {METHODS}; got {method!r}")
     if isinstance(error_blur, bool) or not isinstance(error_blur, (int, float)) \

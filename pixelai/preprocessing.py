@@ -40,6 +40,9 @@ def _check(image) -> np.ndarray:
         raise ValueError(f"Expected a non-empty image; got shape {image.shape}")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
+    if image.shape[:2] == IMAGE_SHAPE or (image.ndim == 3 and image.shape[1:] == IMAGE_SHAPE):
+        raise ValueError(f"Expected a camera frame (H, W[, 3|4]) to preprocess; got shape {image.shape}, the "
+                         "shape of an observation (already preprocessed: pass it to the engine as it is)")
     if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
         raise ValueError(
             f"Expected an image of shape (H, W) grayscale or (H, W, 3|4) RGB[A]; got shape {image.shape}"

@@ -7,6 +7,7 @@ ForwardModel subclass or a factory; it is called with the options given to load_
 from __future__ import annotations
 
 import importlib
+import inspect
 from importlib import metadata
 
 from .forward_model import ForwardModel
@@ -60,11 +61,27 @@ def _resolve(target: str):
 def load_forward_model(name: str, **options) -> ForwardModel:
     """Build the forward model registered under `name` with keyword `options`."""
     models = _all()
-    if name not in models:
+    if not isinstance(name, str) or name not in models:
         raise ValueError(f"Expected a forward model name in {sorted(models)}; got {name!r}")
-    model = _resolve(models[name])(**options)
+    factory = _resolve(models[name])
+    _check_options(name, factory, options)
+    model = factory(**options)
     if not isinstance(model, ForwardModel):
         raise TypeError(
             f"Expected {models[name]!r} to produce a pixelai.ForwardModel; got {type(model).__name__}"
         )
     return model
+
+
+def _check_options(name: str, factory, options: dict) -> None:
+    """ValueError naming the options `factory` takes when `options` holds one it does not."""
+    try:
+        parameters = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):  # no signature to read (e.g. a builtin): the factory checks itself
+        return
+    if any(p.kind is p.VAR_KEYWORD for p in parameters):
+        return
+    known = [p.name for p in parameters if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"Expected options of forward model {name!r} among {known}; got {unknown}")

@@ -118,6 +118,7 @@ class NaoWorld:
         runner of many trials in one world gives each trial its own stream, so a trial's frames
         do not depend on the others).
         """
+        self._check_open()
         q = _vector(q, "q")
         bad = (q < _LOWER - 1e-9) | (q > _UPPER + 1e-9)
         if bad.any():
@@ -138,6 +139,7 @@ class NaoWorld:
         The new angles are q + velocity * dt, each change limited to +-max_step when set, then
         clamped to the joint limits.
         """
+        self._check_open()
         velocity = _vector(velocity, "velocity")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"Expected dt > 0 (s); got {dt}")
@@ -155,6 +157,7 @@ class NaoWorld:
 
     def camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World position (3,) and rotation matrix (3, 3) of the CameraBottom frame."""
+        self._check_open()
         pos, orn = self._p.getLinkState(self._robot, self._link_index[CAMERA_LINK], computeForwardKinematics=True,
                                         physicsClientId=self._client)[4:6]
         return np.array(pos), np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)
@@ -162,6 +165,7 @@ class NaoWorld:
     def hand_pixel(self) -> np.ndarray:
         """Where the hand (l_gripper frame) projects in the frame, as (x, y) in [0, 1] from the
         top-left corner; values outside [0, 1] (or NaN behind the camera) are out of view."""
+        self._check_open()
         pos = np.array(self._p.getLinkState(self._robot, self._link_index["l_gripper"], computeForwardKinematics=True,
                                             physicsClientId=self._client)[4])
         eye, rot = self.camera_pose()
@@ -173,6 +177,7 @@ class NaoWorld:
         return np.array([u, v])
 
     def _render(self, rng: np.random.Generator | None = None):
+        self._check_open()
         if self._frame is None:
             p = self._p
             w, h = self.resolution
@@ -223,6 +228,10 @@ class NaoWorld:
                 self._p.disconnect(physicsClientId=self._client)
             finally:
                 self._client = None
+
+    def _check_open(self) -> None:
+        if getattr(self, "_client", None) is None:
+            raise RuntimeError("Expected an open NaoWorld; got one that was closed (make a new NaoWorld)")
 
     def __enter__(self):
         return self

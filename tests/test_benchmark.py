@@ -114,6 +114,9 @@ def test_config_is_validated():
         BenchmarkConfig(tasks=("dance",))
     with pytest.raises(ValueError, match="levels"):
         BenchmarkConfig(levels=(4,))
+    for twice in (dict(models=("decoder", "decoder")), dict(tasks=("action", "action")), dict(levels=(1, 2, 1))):
+        with pytest.raises(ValueError, match="each of the .* once"):
+            BenchmarkConfig(**twice)
     with pytest.raises(ValueError, match="only with method 'newton'"):
         BenchmarkConfig(method="gradient", jacobian_tol=0.01)
     with pytest.raises(ValueError, match="action_ridge only with method 'newton'"):
@@ -594,6 +597,24 @@ def test_model_options_from_the_command_line():
         with pytest.raises(SystemExit, match="PIXELS"):
             config_from_args(ap.parse_args(["--perception-blur", *bad]))
 
+
+
+def test_a_model_that_does_not_load_stops_the_run_before_any_work(tmp_path):
+    from pixelai.benchmark import run_benchmark
+
+    bad = [BenchmarkConfig(models=("decoder",), model_options=(("decoder", "widht", "2"),)),
+           BenchmarkConfig(models=("decoder",), model_options=(("decoder", "path", str(tmp_path / "none.pt")),)),
+           BenchmarkConfig(models=("decoder",), device="gpu")]
+    for cfg, match in zip(bad, ["among .*got \\['widht'\\]", "none.pt", "device 'gpu'"]):
+        with pytest.raises(ValueError, match=f"Expected model 'decoder' to load .*{match}"):
+            run_benchmark(tmp_path / "out", cfg, show_progress=False)
+        assert not (tmp_path / "out").exists()  # no trial set built, no config written
+
+
+def test_trial_seed_and_noise_are_validated():
+    for bad in (dict(seed=-3), dict(seed=1.5), dict(noise_std=-0.5), dict(noise_std=7.0), dict(noise_std=float("nan"))):
+        with pytest.raises(ValueError, match="Expected (seed an int >= 0|noise_std in \\[0, 1\\))"):
+            TrialConfig(**bad)
 
 
 def test_starts_per_level_reach_their_levels_only(tmp_path):

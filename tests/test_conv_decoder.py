@@ -209,6 +209,17 @@ def test_bad_checkpoints(tmp_path):
         ConvDecoder.from_checkpoint(tmp_path / "plain.pt")
     with pytest.raises(FileNotFoundError):
         ConvDecoder.from_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "notes.txt").write_text("not a checkpoint\n")
+    np.savez(tmp_path / "data.npz", q=np.zeros(3))
+    torch.save({"metadata": {}, "state_dict": {}, "code": ConvDecoder}, tmp_path / "code.pt")
+    for foreign in ("notes.txt", "data.npz", "code.pt"):
+        with pytest.raises(ValueError, match="Expected a PixelAI ConvDecoder checkpoint .*refuses"):
+            ConvDecoder.from_checkpoint(tmp_path / foreign)
+    no_range = {k: v for k, v in blob["metadata"].items() if k != "joint_min"}
+    for meta, match in (([1, 2], "metadata .* a dict; got list"), (no_range, r"none for \['joint_min'\]")):
+        torch.save(dict(blob, metadata=meta), tmp_path / "meta.pt")
+        with pytest.raises(ValueError, match=match):
+            ConvDecoder.from_checkpoint(tmp_path / "meta.pt")
 
 
 def test_from_reference(tmp_path):

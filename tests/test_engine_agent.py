@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pixelai import ActiveInferenceAgent, DivergenceError, ForwardModel, InferenceParams, run_closed_loop
+from pixelai import JOINT_NAMES, ActiveInferenceAgent, DivergenceError, ForwardModel, InferenceParams, run_closed_loop
 
 from .toy_models import TWO_JOINTS, LinearModel, PoisonModel, SmoothModel
 
@@ -199,6 +199,19 @@ def test_closed_loop_drives_nao_worlds():
     lower, upper = NaoWorld.lower, NaoWorld.upper
     np.testing.assert_allclose(log.q[1:], np.clip(log.q[:-1] + log.action * params.dt, lower, upper), atol=1e-12)
     assert log.goal_image_error[0].min() > 0
+
+
+def test_worlds_of_other_joints_or_another_count_of_beliefs_are_refused():
+    class ReversedWorld(IntegratorWorld):
+        joint_names = tuple(reversed(JOINT_NAMES))
+
+    world = ReversedWorld(NaoLinear())
+    with pytest.raises(ValueError, match="Expected worlds with the model's joints .*; got ReversedWorld with"):
+        run_closed_loop(ActiveInferenceAgent(NaoLinear(), InferenceParams.tuned("action", 1)), [world],
+                        np.zeros(4), None, 1)
+    with pytest.raises(ValueError, match=r"Expected mu0 of shape \(B=1, 4\), one belief per world; got shape \(2, 4\)"):
+        run_closed_loop(ActiveInferenceAgent(NaoLinear(), InferenceParams.tuned("action", 1)), [IntegratorWorld(NaoLinear())],
+                        np.zeros(4), None, 1, mu0=torch.zeros(2, 4))
 
 
 def test_action_damping_settles_the_arm_faster():

@@ -3,10 +3,11 @@
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from pixelai import DivergenceError, InferenceParams, perceive
+from pixelai import ActiveInferenceAgent, DivergenceError, InferenceParams, perceive
 from pixelai.inference_params import CHAIN_FACTOR
 
 from .toy_models import LinearModel, PoisonModel, SmoothModel
@@ -241,6 +242,21 @@ def test_bad_steps_and_options_raise():
             perceive(model, x, mu0, params(), **kw)
     with pytest.raises(ValueError, match="Expected params as an InferenceParams"):
         perceive(model, x, mu0, dict(sigma_v=1.0), 5)
+    with pytest.raises(ValueError, match=r"Expected a pixelai.ForwardModel \(load it with pixelai.load_forward_model\('decoder'\)\); got str"):
+        perceive("decoder", x, mu0, params(), 5)
+    with pytest.raises(ValueError, match="Expected a pixelai.ForwardModel; got Linear"):
+        ActiveInferenceAgent(torch.nn.Linear(2, 2), params())
+
+
+def test_numpy_numbers_are_numbers():
+    """A sweep built with numpy passes np.float32 / np.int64: the same run as with Python's numbers."""
+    model, x, mu0 = LinearModel(), observation(LinearModel(), [[0.2, 0.1]]), torch.zeros(1, 2, dtype=torch.float64)
+    plain = perceive(model, x, mu0, params(sigma_v=2.0), 30, tol=1e-6, patience=3)
+    numpy = perceive(model, x, mu0, params(sigma_v=np.float32(2.0)), np.int64(30), tol=np.float64(1e-6), patience=np.int32(3))
+    torch.testing.assert_close(numpy.mu, plain.mu)
+    assert isinstance(params(sigma_v=np.float32(2.0)).sigma_v, float)
+    with pytest.raises(ValueError, match="sigma_v finite and > 0"):
+        params(sigma_v=np.bool_(True))
 
 
 def test_model_without_image_shape_is_checked_against_its_prediction():

@@ -160,6 +160,8 @@ def test_a_bad_variance_weight_is_refused():
             EnsembleModel(pair, variance_weight=bad)
     with pytest.raises(ValueError, match="two or more members"):
         EnsembleModel(pair[:1], variance_weight=1.0)
+    with pytest.raises(ValueError, match=r"sequence of pixelai.ForwardModel members \(one model in a list"):
+        EnsembleModel(pair[0])
     ensemble = EnsembleModel(pair, variance_weight="1500")
     assert ensemble.variance_weight == 1500.0
     with pytest.raises(ValueError, match="method='newton'"):

@@ -91,3 +91,14 @@ def test_command_writes_a_trainable_subset(dataset, tmp_path, capsys):  # noqa: 
         main(["select-views", "--dataset", str(dataset), "--checkpoint", str(ckpt), "--fraction", "1.5",
               "--out", str(tmp_path / "no.npz")])
     assert "Expected 0 < fraction <= 1" in capsys.readouterr().err and not (tmp_path / "no.npz").exists()
+
+
+def test_the_command_line_says_what_is_wrong_without_a_traceback(tmp_path, monkeypatch):
+    (tmp_path / "notes.txt").write_text("not a checkpoint\n")
+    args = ["select-views", "--dataset", str(tmp_path / "none.npz"), "--checkpoint", str(tmp_path / "notes.txt"),
+            "--fraction", "0.25", "--out", str(tmp_path / "out.npz")]
+    with pytest.raises(SystemExit, match="^error: "):
+        main(args)
+    monkeypatch.setenv("PIXELAI_TRACEBACK", "1")
+    with pytest.raises((ValueError, FileNotFoundError)):
+        main(args)

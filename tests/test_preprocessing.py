@@ -44,6 +44,8 @@ def test_grayscale_rgba_and_float_inputs_agree():
     (np.full((10, 10, 3), 1.5), r"\[0, 1\]"),
     (np.full((10, 10, 3), np.nan), "finite"),
     (np.zeros((10, 10, 3), np.int64), "dtype"),
+    (np.zeros((56, 80), np.float32), "already preprocessed"),
+    (np.zeros((1, 56, 80), np.float32), "already preprocessed"),
 ])
 def test_bad_inputs_raise(bad, match):
     with pytest.raises(ValueError, match=match):

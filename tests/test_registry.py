@@ -31,6 +31,20 @@ def test_unknown_name_lists_known_ones():
         load_forward_model("nope")
 
 
+@pytest.mark.parametrize("name", [["decoder"], None, 2])
+def test_a_name_that_is_not_a_string_is_refused(name):
+    with pytest.raises(ValueError, match="Expected a forward model name"):
+        load_forward_model(name)
+
+
+def test_an_unknown_option_lists_the_models_options(monkeypatch):
+    with pytest.raises(ValueError, match=r"among \[.*'width'.*\]; got \['widht'\]"):
+        load_forward_model("decoder", widht=2)
+    _fake_entry_points(monkeypatch, "tests.test_registry:ConstantModel")
+    with pytest.raises(ValueError, match=r"among \['level'\]; got \['colour'\]"):
+        load_forward_model("constant", colour=1)
+
+
 def test_decoder_loads_without_arguments():
     model = load_forward_model("decoder")
     assert isinstance(model, pixelai.ConvDecoder) and not model.training

@@ -112,3 +112,6 @@ def test_close_frees_the_client():
     w.close()
     assert not p.isConnected(client)
     w.close()  # idempotent
+    for use in (lambda: w.reset(np.zeros(4)), lambda: w.step(np.zeros(4), 0.1), w.observation, w.hand_pixel):
+        with pytest.raises(RuntimeError, match="closed"):
+            use()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import time
 from pathlib import Path
@@ -221,7 +222,12 @@ def run_from_args(args) -> int:
     if args.workers < 1:
         raise SystemExit(f"Expected --workers >= 1; got {args.workers}")
     t0 = time.perf_counter()
-    run_benchmark(out, cfg, show_progress=not args.quiet, workers=args.workers)
+    try:
+        run_benchmark(out, cfg, show_progress=not args.quiet, workers=args.workers)
+    except ValueError as err:  # a model that does not load, a resume of another configuration
+        if os.environ.get("PIXELAI_TRACEBACK") == "1":
+            raise
+        raise SystemExit(f"error: {err}") from None
     print((out / "summary.md").read_text())
     print(f"results in {out} (summary.md, summary.json, trials.csv, plots/); this run took "
           f"{(time.perf_counter() - t0) / 60:.1f} min with {args.workers} worker(s)")

@@ -165,6 +165,9 @@ class BenchmarkConfig:
             raise ValueError(f"Expected tasks among {TASKS}; got {self.tasks}")
         if not self.levels or set(self.levels) - {1, 2, 3}:
             raise ValueError(f"Expected levels among (1, 2, 3); got {self.levels}")
+        for name, values in (("models", self.models), ("tasks", self.tasks), ("levels", self.levels)):
+            if len(set(values)) != len(values):
+                raise ValueError(f"Expected each of the {name} once; got {tuple(values)}")
         if self.method not in ("gradient", "newton"):
             raise ValueError(f"Expected method 'gradient' or 'newton'; got {self.method!r}")
         if not self.jacobian_tol >= 0:
@@ -480,17 +483,17 @@ class _ChunkRunner:
     """Runs chunks of one results directory, loading each model and the world once (one per
     process when the chunks are spread over worker processes)."""
 
-    def __init__(self, out: Path, cfg: BenchmarkConfig, threads: int | None = None, trials=None):
+    def __init__(self, out: Path, cfg: BenchmarkConfig, threads: int | None = None, trials=None, models=None):
         self.out, self.cfg = out, cfg
         if threads is not None:
             torch.set_num_threads(threads)
         self.trials = load_or_build(out / "trials.npz", cfg.trials) if trials is None else trials
-        self.models, self.world = {}, None
+        self.models, self.world = dict(models or {}), None
 
     def __call__(self, name: str, task: str, level: int, chunk: int, rows: np.ndarray) -> int:
         cfg = self.cfg
         if name not in self.models:
-            self.models[name] = load_forward_model(name, **cfg.options_for(name)).to(cfg.device).eval()
+            self.models.update(_load_models(cfg, [name]))
         if task == "action" and self.world is None:
             from renderers.nao_world import NaoWorld
 
@@ -504,6 +507,29 @@ class _ChunkRunner:
         if self.world is not None:
             self.world.close()
             self.world = None
+
+
+def _load_models(cfg: BenchmarkConfig, names) -> dict:
+    """Each named model with its options, on cfg.device, in eval mode. Called before a run does any
+    work too, so that a bad option, checkpoint path or device stops it at once with its message
+    (ValueError) rather than hours in, at the first chunk of that model."""
+    models = {}
+    for name in names:
+        try:
+            device = torch.device(cfg.device)
+            models[name] = load_forward_model(name, **cfg.options_for(name)).to(device).eval()
+        except (TypeError, ValueError, RuntimeError, OSError, AssertionError) as err:
+            options = " ".join(f"{name}:{k}={v}" for k, v in cfg.options_for(name).items())
+            raise ValueError(f"Expected model {name!r} to load with options [{options}] on device "
+                             f"{cfg.device!r}; got {type(err).__name__}: {err}") from err
+    return models
+
+
+def _run_complete(out: Path, cfg: BenchmarkConfig, name: str) -> bool:
+    """Whether every chunk of model `name` in cfg is already in `out` (a resumed run need not load it)."""
+    n = cfg.trials.n_cores * cfg.trials.tests_per_core
+    return all(_chunk_path(out, name, task, level, i).is_file()
+               for task in cfg.tasks for level in cfg.levels for i in range(-(-n // cfg.chunk)))
 
 
 _WORKER: _ChunkRunner | None = None
@@ -539,12 +565,13 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"Expected workers an int >= 1; got {workers!r}")
     out = Path(out_dir)
-    (out / "chunks").mkdir(parents=True, exist_ok=True)
     _check_config(out, cfg)
+    runs = [(name, task, level) for name in cfg.models for task in cfg.tasks for level in cfg.levels]
+    models = _load_models(cfg, [name for name in cfg.models if not _run_complete(out, cfg, name)])
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
     trials = load_or_build(out / "trials.npz", cfg.trials)
     n = trials.cores.shape[0] * trials.starts[1].shape[1]
     chunks = [np.arange(i, min(i + cfg.chunk, n)) for i in range(0, n, cfg.chunk)]
-    runs = [(name, task, level) for name in cfg.models for task in cfg.tasks for level in cfg.levels]
     jobs = [(*run, i, rows) for run in runs for i, rows in enumerate(chunks)
             if not _chunk_path(out, *run, i).is_file()]
     _record_provenance(out, cfg, workers, computes=bool(jobs))
@@ -554,7 +581,7 @@ def run_benchmark(out_dir, cfg: BenchmarkConfig = BenchmarkConfig(), *, show_pro
     bars = RunBars(runs, [job[:3] for job in jobs], n, left, slots=workers, show=show_progress)
     try:
         if workers == 1:
-            runner = _ChunkRunner(out, cfg, trials=trials)
+            runner = _ChunkRunner(out, cfg, trials=trials, models=models)
             try:
                 for job in jobs:
                     bars.finished(job[:3], runner(*job))

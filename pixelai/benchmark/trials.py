@@ -46,6 +46,11 @@ class TrialConfig:
         lo, hi = self.perturbation_deg
         if not 0 < lo <= hi:
             raise ValueError(f"Expected 0 < perturbation_deg[0] <= perturbation_deg[1]; got {self.perturbation_deg}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"Expected seed an int >= 0; got {self.seed!r}")
+        if not (isinstance(self.noise_std, (int, float)) and 0 <= self.noise_std < 1):
+            raise ValueError(f"Expected noise_std in [0, 1) (the pixel noise's std, images in [0, 1]); "
+                             f"got {self.noise_std!r}")
         if not 0 <= self.min_start_coverage <= self.min_coverage:
             raise ValueError(f"Expected 0 <= min_start_coverage <= min_coverage ({self.min_coverage}); "
                              f"got {self.min_start_coverage}")
