@@ -23,7 +23,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           mean_squared, metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
-from .inference_params import InferenceParams, nonnegative, nonnegative_int
+from .inference_params import GRADIENT_SPACES, InferenceParams, nonnegative, nonnegative_int
 from .perception import (DivergenceError, check_beliefs, check_images, check_model, check_prediction,
                          divergence_message, eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 
@@ -227,6 +227,8 @@ class ActiveInferenceAgent:
         self._engine, self._observe = sensory_form(model)
         self.params = params
         self.gradient_space = params.gradient_space if gradient_space is None else gradient_space
+        if self.gradient_space not in GRADIENT_SPACES:
+            raise ValueError(f"Expected gradient_space in {GRADIENT_SPACES}; got {self.gradient_space!r}")
         self.clamp_to_limits = clamp_to_limits
         self.mu: torch.Tensor | None = None
         self.a: torch.Tensor | None = None

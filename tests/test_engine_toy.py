@@ -246,6 +246,8 @@ def test_bad_steps_and_options_raise():
         perceive("decoder", x, mu0, params(), 5)
     with pytest.raises(ValueError, match="Expected a pixelai.ForwardModel; got Linear"):
         ActiveInferenceAgent(torch.nn.Linear(2, 2), params())
+    with pytest.raises(ValueError, match="Expected gradient_space in"):
+        ActiveInferenceAgent(model, params(), gradient_space="deg")  # at construction, not at reset
 
 
 def test_numpy_numbers_are_numbers():
