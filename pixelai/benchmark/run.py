@@ -518,7 +518,7 @@ def _load_models(cfg: BenchmarkConfig, names) -> dict:
         try:
             device = torch.device(cfg.device)
             models[name] = load_forward_model(name, **cfg.options_for(name)).to(device).eval()
-        except (TypeError, ValueError, RuntimeError, OSError, AssertionError) as err:
+        except (TypeError, ValueError, RuntimeError, OSError) as err:
             options = " ".join(f"{name}:{k}={v}" for k, v in cfg.options_for(name).items())
             raise ValueError(f"Expected model {name!r} to load with options [{options}] on device "
                              f"{cfg.device!r}; got {type(err).__name__}: {err}") from err
