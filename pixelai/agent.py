@@ -23,7 +23,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           mean_squared, metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
-from .inference_params import GRADIENT_SPACES, InferenceParams, nonnegative, nonnegative_int
+from .inference_params import GRADIENT_SPACES, InferenceParams, is_int, nonnegative, nonnegative_int
 from .perception import (DivergenceError, check_beliefs, check_images, check_model, check_prediction,
                          divergence_message, eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 
@@ -585,7 +585,7 @@ def run_closed_loop(agent: ActiveInferenceAgent, worlds, q0, goal, steps: int, *
     goal_mu: (B, n) rad, the agent's estimate of the goal's angles (ActiveInferenceAgent.reset).
     """
     worlds = list(worlds) if isinstance(worlds, (list, tuple)) else [worlds]
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+    if not is_int(steps) or steps < 1:
         raise ValueError(f"Expected steps as an int >= 1; got {steps!r}")
     batch, n = len(worlds), len(agent.model.joint_names)
     for world in worlds:  # a world that names its joints (NaoWorld does) must name the model's, in its order
