@@ -23,7 +23,8 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           mean_squared, metric_solve, perception_term, predict_with_graph, predicted_error_reduction,
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
-from .inference_params import GRADIENT_SPACES, InferenceParams, is_int, nonnegative, nonnegative_int
+from .inference_params import GRADIENT_SPACES, InferenceParams
+from .number_checks import is_int, nonnegative, nonnegative_int
 from .perception import (DivergenceError, check_beliefs, check_images, check_model, check_prediction,
                          divergence_message, eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 

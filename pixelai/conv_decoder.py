@@ -13,6 +13,7 @@ from torch import nn
 from .atomic_io import atomic_path
 from .constants import IMAGE_SHAPE, JOINT_NAMES
 from .forward_model import ForwardModel
+from .number_checks import is_int
 
 ARCHITECTURE = "pixelai.ConvDecoder"
 ARCHITECTURE_VERSION = 1
@@ -64,13 +65,13 @@ class ConvDecoder(ForwardModel):
             raise ValueError(f"Expected finite joint ranges with max > min; got min {jmin.tolist()}, max {jmax.tolist()}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"Expected dropout in [0, 1); got {dropout}")
-        if isinstance(width, bool) or not isinstance(width, int) or width < 1:
+        if not is_int(width) or width < 1:
             raise ValueError(f"Expected width an int >= 1; got {width!r}")
-        if (isinstance(fourier_bands, bool) or not isinstance(fourier_bands, int)
+        if (not is_int(fourier_bands)
                 or not 0 <= fourier_bands <= MAX_FOURIER_BANDS):
             raise ValueError(f"Expected fourier_bands an int in [0, {MAX_FOURIER_BANDS}]; got {fourier_bands!r}")
-        self.width = width
-        self.fourier_bands = fourier_bands
+        self.width = width = int(width)
+        self.fourier_bands = fourier_bands = int(fourier_bands)
         self.grid = (16 * width, 7, 10)  # the feature map the linear layers reshape to
         c, wide = 16 * width, 64 * width
         self.joint_names = tuple(joint_names)
@@ -192,7 +193,7 @@ class ConvDecoder(ForwardModel):
         that training can tell the copies apart: with noise 0 they receive the same gradients
         forever. Joint normalisation, dropout and metadata are kept.
         """
-        if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+        if not is_int(factor) or factor < 1:
             raise ValueError(f"Expected factor an int >= 1; got {factor!r}")
         if not (math.isfinite(noise) and noise >= 0):
             raise ValueError(f"Expected noise >= 0; got {noise!r}")

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from .atomic_io import atomic_path
 from .constants import IMAGE_SHAPE, JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+from .number_checks import is_int
 
 METHODS = ("uniform", "operator", "gaussian")
 GAUSSIANS = ("fitted", "authors")  # the third set's Gaussian: fitted to this operator set, or the authors' fit
@@ -277,7 +278,7 @@ def make_dataset(cfg: DatasetConfig = DatasetConfig(), *, show_progress: bool = 
     """Render the dataset; returns a dict of arrays (angles (N, 4) rad, images (N, 56, 80) uint8,
     method (N,) index into METHODS) and the provenance. A sampler that draws `max_rejected` views in
     a row outside the coverage band raises RuntimeError."""
-    if isinstance(max_rejected, bool) or not isinstance(max_rejected, int) or max_rejected < 1:
+    if not is_int(max_rejected) or max_rejected < 1:
         raise ValueError(f"Expected max_rejected an int >= 1; got {max_rejected!r}")
     from renderers.nao_world import NaoWorld
 

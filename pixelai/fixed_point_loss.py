@@ -27,6 +27,7 @@ import torch
 from .free_energy import metric_solve
 from .ensemble_model import variance_precision
 from .image_blur import GaussianBlur
+from .number_checks import is_int
 
 
 def fixed_point_shift(jac: torch.Tensor, residual: torch.Tensor, *, blur: float = 0.0,
@@ -72,7 +73,7 @@ def settle(jacobian, angles: torch.Tensor, images: torch.Tensor, *, steps: int, 
     predictive variance V (B, P), and each step weighs the blurred error by 1 / (1 + lambda B V) at
     the current mu, as perceive does.
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+    if not is_int(steps) or steps < 0:
         raise ValueError(f"Expected steps an int >= 0; got {steps!r}")
     smooth = GaussianBlur(blur) if blur else None
 

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from .fixed_point_loss import fixed_point_shift
 from .free_energy import jacobian_forward
+from .number_checks import is_int
 
 
 def fixed_point_scores(model, angles: np.ndarray, images: np.ndarray, *, blur: float = 2.0, batch: int = 250,
@@ -29,7 +30,7 @@ def fixed_point_scores(model, angles: np.ndarray, images: np.ndarray, *, blur: f
     perception's error blur (pixels, 0: none)."""
     if angles.ndim != 2 or images.ndim != 4 or len(angles) != len(images):
         raise ValueError(f"Expected angles (N, n) and images (N, 1, H, W) of one N; got {angles.shape} and {images.shape}")
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+    if not is_int(batch) or batch < 1:
         raise ValueError(f"Expected batch an int >= 1; got {batch!r}")
     scores = np.empty(len(angles))
     with torch.no_grad():

@@ -12,6 +12,8 @@ import math
 
 import torch
 
+from .number_checks import is_real
+
 
 class GaussianBlur:
     """B: images (..., H, W) -> the same shape, each image convolved with a Gaussian of std
@@ -19,7 +21,7 @@ class GaussianBlur:
     """
 
     def __init__(self, sigma: float):
-        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not (math.isfinite(sigma) and sigma > 0):
+        if not is_real(sigma) or not (math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"Expected a blur std sigma > 0 (pixels); got {sigma!r}")
         self.sigma = float(sigma)
         self.radius = max(1, math.ceil(3 * self.sigma))

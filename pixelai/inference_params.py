@@ -22,12 +22,10 @@ shipped decoder (benchmark issue).
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass, fields, replace
 
-import numpy as np
-
 from .constants import JOINT_LIMITS, JOINT_NAMES
+from .number_checks import is_real
 
 GRADIENT_SPACES = ("radians", "normalized")
 TASKS = ("perception", "action")
@@ -119,35 +117,11 @@ class InferenceParams:
         is its own value (the shipped decoder's data range gives about 1.64, LShoulderRoll).
         Derived by the chain factor, not yet measured against the shipped decoder.
         """
-        if isinstance(chain_factor, bool) or not isinstance(chain_factor, (int, float)) \
+        if not is_real(chain_factor) \
                 or not (math.isfinite(chain_factor) and chain_factor > 0):
             raise ValueError(f"Expected chain_factor finite and > 0; got {chain_factor!r}")
         p = cls.paper(task, level)
         return replace(p, sigma_v=p.sigma_v * chain_factor, beta=p.beta / chain_factor, gradient_space="radians")
-
-
-def nonnegative(value, name: str, unit: str) -> float:
-    """value as a float if it is a finite real >= 0 (not a bool); else ValueError naming it."""
-    if not is_real(value) or not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"Expected {name} >= 0 ({unit}); got {value!r}")
-    return float(value)
-
-
-def nonnegative_int(value, name: str, unit: str) -> int:
-    """value if it is an int >= 0 (not a bool); else ValueError naming it."""
-    if not is_int(value) or value < 0:
-        raise ValueError(f"Expected {name} an int >= 0 ({unit}); got {value!r}")
-    return int(value)
-
-
-def is_real(value) -> bool:
-    """A real number, Python's or numpy's (np.float32(2.0) is one), not a bool."""
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-
-
-def is_int(value) -> bool:
-    """An integer, Python's or numpy's (np.int64(5) is one), not a bool."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
 
 
 def _check_task_level(task, level) -> None:

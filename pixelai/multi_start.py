@@ -26,6 +26,7 @@ import torch
 from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
 from .ensemble_model import variance_precision
 from .image_blur import GaussianBlur
+from .number_checks import is_int, is_real
 from .perception import check_beliefs, check_images, eval_mode, sensory_form
 from .robust_likelihood import cauchy_cost, check_robust_scale
 
@@ -36,7 +37,7 @@ def prior_candidates(count: int, *, seed: int, mean=NAO_GAUSSIAN_MEAN, cov=NAO_G
                      joint_names=JOINT_NAMES) -> torch.Tensor:
     """(count, n) float32 poses (rad) drawn from the Gaussian (mean (n,), cov (n, n)) with the
     generator seeded by `seed`, redrawn until within JOINT_LIMITS of joint_names."""
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+    if not is_int(count) or count < 1:
         raise ValueError(f"Expected count an int >= 1; got {count!r}")
     mean, cov = np.asarray(mean, dtype=np.float64), np.asarray(cov, dtype=np.float64)
     n = len(joint_names)
@@ -61,9 +62,9 @@ def local_candidates(mu0: torch.Tensor, count: int, *, spread: float, seeds, joi
     trial's candidates do not depend on the others in its batch), clipped to JOINT_LIMITS. For a
     start that is already near the truth (levels 1 and 2), where the prior's poses far off would find
     the model's far minima."""
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+    if not is_int(count) or count < 1:
         raise ValueError(f"Expected count an int >= 1; got {count!r}")
-    if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not (math.isfinite(spread) and spread > 0):
+    if not is_real(spread) or not (math.isfinite(spread) and spread > 0):
         raise ValueError(f"Expected spread > 0 (rad); got {spread!r}")
     if mu0.ndim != 2 or mu0.shape[1] != len(joint_names):
         raise ValueError(f"Expected mu0 of shape (B, {len(joint_names)}); got {tuple(mu0.shape)}")
@@ -109,7 +110,7 @@ def _variance_precision(model, mu: torch.Tensor, variance_weight: float, blur: G
 
 
 def _blur(error_blur: float) -> GaussianBlur | None:
-    if isinstance(error_blur, bool) or not isinstance(error_blur, (int, float)) \
+    if not is_real(error_blur) \
             or not (math.isfinite(error_blur) and error_blur >= 0):
         raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
     return GaussianBlur(error_blur) if error_blur > 0 else None
@@ -146,7 +147,7 @@ def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, co
     error_blur pixels), best first, each at least `separation` rad (max over the joints) from mu0
     and from the ones before it. Where fewer candidates are that far apart, the rest repeat the
     nearest of all."""
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+    if not is_int(count) or count < 1:
         raise ValueError(f"Expected count an int >= 1; got {count!r}")
     if not (math.isfinite(separation) and separation >= 0):
         raise ValueError(f"Expected separation >= 0 (rad); got {separation!r}")

@@ -30,7 +30,8 @@ from .free_energy import (adapt_sigma_v, belief_derivative, euler_step, jacobian
 from .ensemble_model import variance_precision
 from .forward_model import ForwardModel
 from .image_blur import GaussianBlur
-from .inference_params import GRADIENT_SPACES, InferenceParams, is_int, is_real
+from .inference_params import GRADIENT_SPACES, InferenceParams
+from .number_checks import is_int, is_real
 from .robust_likelihood import cauchy_cost, cauchy_weights, check_robust_scale
 
 LIMIT_SLACK = 1e-6
@@ -251,7 +252,7 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     steps, patience, tol = int(steps), int(patience), float(tol)
     if method not in METHODS:
         raise ValueError(f"Expected method in {METHODS}; got {method!r}")
-    if isinstance(error_blur, bool) or not isinstance(error_blur, (int, float)) \
+    if not is_real(error_blur) \
             or not (math.isfinite(error_blur) and error_blur >= 0):
         raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
     blur = GaussianBlur(error_blur) if error_blur > 0 else None

@@ -26,6 +26,8 @@ import math
 
 import torch
 
+from .number_checks import is_real
+
 MIN_SCALE = 1e-4
 """The smallest scale accepted: far below any image's noise, and well above where (e / c)^2
 overflows in float32."""
@@ -35,7 +37,7 @@ def check_robust_scale(scale) -> float | None:
     """`scale` as a float >= MIN_SCALE, or None (off); raises ValueError for anything else."""
     if scale is None:
         return None
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale >= MIN_SCALE):
+    if not is_real(scale) or not (math.isfinite(scale) and scale >= MIN_SCALE):
         raise ValueError(f"Expected robust_scale >= {MIN_SCALE} (image intensity units, e.g. 0.3) or None (off); "
                          f"got {scale!r}")
     return float(scale)

@@ -43,6 +43,23 @@ def apply_velocity(q, velocity, dt: float, max_step=None) -> np.ndarray:
     return np.clip(np.asarray(q, dtype=np.float64) + dq, _LOWER, _UPPER)
 
 
+def _is_real(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
+def _resolution(resolution) -> tuple[int, int]:
+    """(width, height) from a pair of integers, refused unless one of SUPPORTED_RESOLUTIONS."""
+    pair = tuple(resolution) if isinstance(resolution, (tuple, list, np.ndarray)) else None
+    if pair is None or len(pair) != 2 or not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+                                                 for x in pair):
+        raise ValueError(f"Expected resolution as (width, height), one of {SUPPORTED_RESOLUTIONS}; "
+                         f"got {resolution!r}")
+    pair = (int(pair[0]), int(pair[1]))
+    if pair not in SUPPORTED_RESOLUTIONS:
+        raise ValueError(f"Expected resolution in {SUPPORTED_RESOLUTIONS}; got {pair}")
+    return pair
+
+
 class NaoWorld:
     """A PyBullet world of NAO's torso, head and left arm; the arm is moved kinematically.
 
@@ -64,13 +81,11 @@ class NaoWorld:
                  camera: CameraSpec | None = None):
         import pybullet as p
 
-        resolution = STANDARD_RESOLUTION if resolution is None else tuple(int(x) for x in resolution)
-        if resolution not in SUPPORTED_RESOLUTIONS:
-            raise ValueError(f"Expected resolution in {SUPPORTED_RESOLUTIONS}; got {resolution}")
-        if not (np.isfinite(noise_std) and noise_std >= 0):
-            raise ValueError(f"Expected noise_std >= 0; got {noise_std}")
-        if max_step is not None and not (np.isfinite(max_step) and max_step > 0):
-            raise ValueError(f"Expected max_step > 0 (rad) or None; got {max_step}")
+        resolution = STANDARD_RESOLUTION if resolution is None else _resolution(resolution)
+        if not (_is_real(noise_std) and np.isfinite(noise_std) and noise_std >= 0):
+            raise ValueError(f"Expected noise_std >= 0; got {noise_std!r}")
+        if max_step is not None and not (_is_real(max_step) and np.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"Expected max_step > 0 (rad) or None; got {max_step!r}")
         self.resolution = resolution
         self.noise_std = float(noise_std)
         self.seed = seed

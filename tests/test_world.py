@@ -102,6 +102,14 @@ def test_bad_inputs(world):
         world.step([0, 0, 0, 0], 0.0)
     with pytest.raises(ValueError, match="resolution"):
         NaoWorld(resolution=(100, 100))
+    for bad in ("640x480", 640, (640.0, 480.0), (640, 480, 3)):
+        with pytest.raises(ValueError, match=r"Expected resolution as \(width, height\)"):
+            NaoWorld(resolution=bad)
+    for bad in ("0.1", -0.1, float("nan"), True):
+        with pytest.raises(ValueError, match="noise_std"):
+            NaoWorld(noise_std=bad)
+    with pytest.raises(ValueError, match="max_step"):
+        NaoWorld(max_step="0.1")
 
 
 def test_close_frees_the_client():

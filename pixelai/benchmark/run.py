@@ -27,7 +27,8 @@ import torch
 from ..atomic_io import atomic_path, atomic_text
 from ..data import git_commit, uncommitted_changes
 from ..robust_likelihood import check_robust_scale
-from ..inference_params import LEVELS, nonnegative, nonnegative_int
+from ..inference_params import LEVELS
+from ..number_checks import nonnegative, nonnegative_int
 from ..multi_start import local_candidates, prior_candidates
 from ..registry import load_forward_model
 from .metrics import abs_error_deg, per_joint, summarise_action, summarise_goal_inference, summarise_perception
@@ -185,7 +186,7 @@ class BenchmarkConfig:
         newton_goal = self.method == "newton" and self.action_error == "goal"
         if self.action_trust_window is None:
             object.__setattr__(self, "action_trust_window", DEFAULT_TRUST_WINDOW if newton_goal else 0)
-        nonnegative_int(self.action_trust_window, "action_trust_window", "steps")
+        object.__setattr__(self, "action_trust_window", nonnegative_int(self.action_trust_window, "action_trust_window", "steps"))
         if self.action_trust_window and (self.method != "newton" or self.action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method 'newton' and action_error 'goal'; got "
                              f"method {self.method!r}, action_error {self.action_error!r}")
@@ -204,7 +205,7 @@ class BenchmarkConfig:
         if self.action_blur and self.action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error 'goal'; got action_blur={self.action_blur} "
                              f"with action_error {self.action_error!r}")
-        nonnegative_int(self.action_blur_when_still, "action_blur_when_still", "steps")
+        object.__setattr__(self, "action_blur_when_still", nonnegative_int(self.action_blur_when_still, "action_blur_when_still", "steps"))
         if self.action_blur_when_still and not self.action_blur:
             raise ValueError(f"Expected action_blur_when_still only with action_blur > 0; got action_blur_when_still="
                              f"{self.action_blur_when_still} with action_blur {self.action_blur}")
@@ -218,7 +219,7 @@ class BenchmarkConfig:
                    stall_tol=self.action_stall_tol)  # validates them
         if self.action_reperceive is None:
             object.__setattr__(self, "action_reperceive", self.action_patience * 2 // 3 if newton_goal else 0)
-        nonnegative_int(self.action_reperceive, "action_reperceive", "steps")
+        object.__setattr__(self, "action_reperceive", nonnegative_int(self.action_reperceive, "action_reperceive", "steps"))
         if self.action_reperceive >= self.action_patience:
             raise ValueError(f"Expected action_reperceive below action_patience ({self.action_patience} steps: a "
                              f"trial still that long stops); got {self.action_reperceive}")

@@ -16,6 +16,7 @@ import torch
 from ..agent import ActiveInferenceAgent
 from ..inference_params import InferenceParams
 from ..multi_start import best_start, screen_starts, visual_error
+from ..number_checks import is_int
 from ..perception import perceive
 from .stopping import ActionStop
 
@@ -53,7 +54,7 @@ def run_perception(model, images: np.ndarray, mu0: np.ndarray, q_true: np.ndarra
     """
     x = torch.as_tensor(images, dtype=torch.float32, device=device)
     m0 = torch.as_tensor(mu0, dtype=torch.float32, device=device)
-    if isinstance(starts, bool) or not isinstance(starts, int) or starts < 1:
+    if not is_int(starts) or starts < 1:
         raise ValueError(f"Expected starts an int >= 1; got {starts!r}")
     if starts == 1:
         return _perceive_once(model, x, m0, q_true, params, steps, early_exit=early_exit, method=method,

@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from ..number_checks import is_int
+
 
 class ActionStop:
     """Per-trial stop state of B trials; `update` is called once per step with the trials still running."""
@@ -23,7 +25,7 @@ class ActionStop:
                  min_steps: int = 50):
         for name, value, low in (("patience", patience, 1), ("stall_window", stall_window, 0),
                                  ("min_steps", min_steps, 0)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            if not is_int(value) or value < low:
                 raise ValueError(f"Expected {name} an int >= {low} (steps); got {value!r}")
         if not (math.isfinite(stall_tol) and 0 < stall_tol < 1):
             raise ValueError(f"Expected 0 < stall_tol < 1 (a relative fall of the goal error); got {stall_tol!r}")

@@ -1,0 +1,32 @@
+"""Checks of numeric arguments: Python's and numpy's numbers alike (np.int64(5) is an int), bools refused."""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import numpy as np
+
+
+def nonnegative(value, name: str, unit: str) -> float:
+    """value as a float if it is a finite real >= 0 (not a bool); else ValueError naming it."""
+    if not is_real(value) or not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"Expected {name} >= 0 ({unit}); got {value!r}")
+    return float(value)
+
+
+def nonnegative_int(value, name: str, unit: str) -> int:
+    """value if it is an int >= 0 (not a bool); else ValueError naming it."""
+    if not is_int(value) or value < 0:
+        raise ValueError(f"Expected {name} an int >= 0 ({unit}); got {value!r}")
+    return int(value)
+
+
+def is_real(value) -> bool:
+    """A real number, Python's or numpy's (np.float32(2.0) is one), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def is_int(value) -> bool:
+    """An integer, Python's or numpy's (np.int64(5) is one), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
