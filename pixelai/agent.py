@@ -24,7 +24,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
 from .inference_params import GRADIENT_SPACES, InferenceParams
-from .number_checks import is_int, nonnegative, nonnegative_int
+from .number_checks import is_int, is_real, nonnegative, nonnegative_int
 from .perception import (DivergenceError, check_beliefs, check_images, check_model, check_prediction,
                          divergence_message, eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 
@@ -165,14 +165,14 @@ class ActiveInferenceAgent:
             raise ValueError(f"Expected params as an InferenceParams; got {type(params).__name__}")
         if method not in ("gradient", "newton"):
             raise ValueError(f"Expected method 'gradient' or 'newton'; got {method!r}")
-        if not (math.isfinite(jacobian_tol) and jacobian_tol >= 0):
-            raise ValueError(f"Expected jacobian_tol >= 0 (rad); got {jacobian_tol}")
+        if not isinstance(clamp_to_limits, bool):
+            raise ValueError(f"Expected clamp_to_limits a bool; got {clamp_to_limits!r}")
+        jacobian_tol = nonnegative(jacobian_tol, "jacobian_tol", "rad")
         if jacobian_tol > 0 and method != "newton":
             raise ValueError(f"Expected jacobian_tol only with method='newton'; got method={method!r}")
-        if not (math.isfinite(max_step) and max_step > 0):
-            raise ValueError(f"Expected max_step > 0 (rad); got {max_step}")
-        if not (math.isfinite(action_ridge) and action_ridge >= 0):
-            raise ValueError(f"Expected action_ridge >= 0; got {action_ridge}")
+        if not (is_real(max_step) and math.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"Expected max_step > 0 (rad); got {max_step!r}")
+        action_ridge = nonnegative(action_ridge, "action_ridge", "the Newton metric's ridge")
         if action_ridge > 0 and method != "newton":
             raise ValueError(f"Expected action_ridge only with method='newton'; got method={method!r}")
         if action_error not in ACTION_ERRORS:
@@ -181,8 +181,8 @@ class ActiveInferenceAgent:
         if action_trust_window and (method != "newton" or action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method='newton' and action_error='goal'; got "
                              f"method={method!r}, action_error={action_error!r}")
-        if not (math.isfinite(action_trust_floor) and action_trust_floor > 0):
-            raise ValueError(f"Expected action_trust_floor > 0; got {action_trust_floor}")
+        if not (is_real(action_trust_floor) and math.isfinite(action_trust_floor) and action_trust_floor > 0):
+            raise ValueError(f"Expected action_trust_floor > 0; got {action_trust_floor!r}")
         action_blur = nonnegative(action_blur, "action_blur", "pixels")
         if action_blur and action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error='goal'; got action_error={action_error!r}")
@@ -286,15 +286,19 @@ class ActiveInferenceAgent:
         self.messages = []
         self.steps = 0
 
+    def _check_reset(self, what: str) -> None:
+        if self.mu is None:
+            raise RuntimeError(f"Expected reset(mu0) before {what}; got {what} on an agent that was never reset")
+
     @property
     def action_ridges(self) -> torch.Tensor:
         """(B,) each trial's current action ridge (action_ridge, or as action_trust_window adapted it)."""
+        self._check_reset("action_ridges")
         return self._ridge.clone()
 
     def step(self, observation) -> AgentStep:
         """One iteration of Algorithm 1 on observation (B, 1, H, W) in [0, 1] (tensor or array)."""
-        if self.mu is None:
-            raise RuntimeError("Expected reset(mu0) before step(); got step() on an agent that was never reset")
+        self._check_reset("step()")
         p, t = self.params, self.steps
         x_all = check_images(self.model, observation, self.mu, name="observation")
         batch = self.mu.shape[0]
@@ -471,6 +475,7 @@ class ActiveInferenceAgent:
     def blurred(self) -> torch.Tensor:
         """(B,) bool: the trials that act on the blurred error (all of them with action_blur and
         action_blur_when_still 0; with action_blur_when_still, those that have been still that long)."""
+        self._check_reset("blurred")
         if not self.action_blur_when_still:
             return torch.full_like(self._blurred, bool(self.action_blur))
         return self._blurred.clone()
@@ -505,14 +510,27 @@ class ActiveInferenceAgent:
         return self._jac[ids]
 
     def keep(self, rows) -> None:
-        """Go on with only the trials `rows` (indices into the current batch, in that order).
+        """Go on with only the trials `rows`: indices into the current batch (in that order), or a
+        (B,) bool mask of the trials to keep.
 
         Benchmarks drop finished trials so that later steps cost less; messages keep their old
         trial numbers.
         """
-        if self.mu is None:
-            raise RuntimeError("Expected reset(mu0) before keep(); got keep() on an agent that was never reset")
-        rows = torch.as_tensor(rows, dtype=torch.long, device=self.mu.device)
+        self._check_reset("keep()")
+        rows = torch.as_tensor(rows, device=self.mu.device)
+        if rows.numel() == 0:
+            rows = rows.long()  # torch.as_tensor([]) is float
+        batch = len(self.mu)
+        if rows.dtype == torch.bool:
+            if rows.shape != (batch,):
+                raise ValueError(f"Expected a bool mask of shape ({batch},); got {tuple(rows.shape)}")
+            rows = rows.nonzero().flatten()
+        if rows.is_floating_point() or rows.is_complex() or rows.ndim != 1:
+            raise ValueError(f"Expected rows a 1-D tensor of int indices or a bool mask; got {rows.dtype} of shape "
+                             f"{tuple(rows.shape)}")
+        rows = rows.long()
+        if len(rows) and (int(rows.min()) < 0 or int(rows.max()) >= batch):
+            raise ValueError(f"Expected row indices in [0, {batch}); got {rows.tolist()}")
         for name in ("mu", "a", "goal", "goal_mu", "_far", "sigma_v", "adapted", "failed", "_jac", "_jac_at", "_ridge",
                      "_window_error", "_window_fall", "_blurred", "_still"):
             value = getattr(self, name)

@@ -13,7 +13,7 @@ from torch import nn
 from .atomic_io import atomic_path
 from .constants import IMAGE_SHAPE, JOINT_NAMES
 from .forward_model import ForwardModel
-from .number_checks import is_int
+from .number_checks import is_int, is_real
 
 ARCHITECTURE = "pixelai.ConvDecoder"
 ARCHITECTURE_VERSION = 1
@@ -63,8 +63,8 @@ class ConvDecoder(ForwardModel):
             raise ValueError(f"Expected joint_min and joint_max of shape ({n},); got {tuple(jmin.shape)}, {tuple(jmax.shape)}")
         if not (torch.isfinite(jmin).all() and torch.isfinite(jmax).all() and (jmax > jmin).all()):
             raise ValueError(f"Expected finite joint ranges with max > min; got min {jmin.tolist()}, max {jmax.tolist()}")
-        if not 0.0 <= dropout < 1.0:
-            raise ValueError(f"Expected dropout in [0, 1); got {dropout}")
+        if not (is_real(dropout) and 0.0 <= dropout < 1.0):
+            raise ValueError(f"Expected dropout in [0, 1); got {dropout!r}")
         if not is_int(width) or width < 1:
             raise ValueError(f"Expected width an int >= 1; got {width!r}")
         if (not is_int(fourier_bands)
@@ -92,6 +92,7 @@ class ConvDecoder(ForwardModel):
 
     def normalize(self, mu: torch.Tensor) -> torch.Tensor:
         """Radians (B, n) -> the network's input in [-1, 1] over the training range."""
+        self.check_mu(mu)
         return (mu - self.joint_min.to(mu.dtype)) * self.input_scale.to(mu.dtype) - 1.0
 
     def fourier_features(self, x: torch.Tensor) -> torch.Tensor:
@@ -129,6 +130,7 @@ class ConvDecoder(ForwardModel):
         return out.to(self.joint_min.device).train(self.training)
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        """mu (B, n) rad -> the expected image (B, 1, 56, 80) in [0, 1], in the network's dtype."""
         x = self.normalize(mu).to(self.joint_min.dtype)
         h = self.ff_layers[1:](self._first_layer(x)).view(-1, *self.grid)
         return self.conv_layers(h).to(mu.dtype)
@@ -195,7 +197,7 @@ class ConvDecoder(ForwardModel):
         """
         if not is_int(factor) or factor < 1:
             raise ValueError(f"Expected factor an int >= 1; got {factor!r}")
-        if not (math.isfinite(noise) and noise >= 0):
+        if not (is_real(noise) and math.isfinite(noise) and noise >= 0):
             raise ValueError(f"Expected noise >= 0; got {noise!r}")
         wide = ConvDecoder(self.joint_min.cpu().numpy(), self.joint_max.cpu().numpy(), joint_names=self.joint_names,
                            dropout=self.conv_layers[8].p, width=self.width * factor,
@@ -250,7 +252,7 @@ class ConvDecoder(ForwardModel):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"Expected a ConvDecoder checkpoint at {path}; got no file")
-        blob = _load_weights(path, map_location, "a PixelAI ConvDecoder checkpoint (ConvDecoder.save)")
+        blob = load_weights_only(path, map_location, "a PixelAI ConvDecoder checkpoint (ConvDecoder.save)")
         if not (isinstance(blob, dict) and "metadata" in blob and "state_dict" in blob):
             raise ValueError(f"Expected a PixelAI checkpoint with 'metadata' and 'state_dict' in {path}; got "
                              f"{sorted(blob)[:6] if isinstance(blob, dict) else type(blob).__name__} "
@@ -285,7 +287,7 @@ class ConvDecoder(ForwardModel):
         if rng.shape != (2, len(JOINT_NAMES)):
             raise ValueError(f"Expected a 2x{len(JOINT_NAMES)} data range (row 0 max, row 1 min) in "
                              f"{data_range_path}; got shape {rng.shape}")
-        state = _load_weights(weights_path, map_location, "the authors' decoder state_dict")
+        state = load_weights_only(weights_path, map_location, "the authors' decoder state_dict")
         if not isinstance(state, dict):
             raise ValueError(f"Expected a state_dict in {weights_path}; got {type(state).__name__}")
         expected = {f"{k}.{p}" for k in _REFERENCE_KEYS for p in ("weight", "bias")}
@@ -298,7 +300,7 @@ class ConvDecoder(ForwardModel):
         return model.eval()
 
 
-def _load_weights(path, map_location, expected: str):
+def load_weights_only(path, map_location, expected: str):
     """torch.load(weights_only=True), with a file that is no torch checkpoint (or holds pickled code)
     refused as not `expected`."""
     try:

@@ -73,6 +73,7 @@ class EnsembleModel(ForwardModel):
         self.variance_weight = check_variance_weight(variance_weight, len(members))
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        """mu (B, n) rad -> the weighted mean of the members' images (B, 1, H, W) in [0, 1]."""
         return sum(w * m(mu) for w, m in zip(self.weights, self.members))
 
     def predict_with_variance(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,6 +84,7 @@ class EnsembleModel(ForwardModel):
         return g, sum(w * (g_k - g) ** 2 for w, g_k in zip(self.weights, predictions))
 
     def jacobian(self, mu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(g (B, P), dg/dmu (B, P, n) per rad), P = H * W: the weighted mean of the members'."""
         g, jac, _ = self._members_jacobians(mu, variance=False)
         return g, jac
 

@@ -21,7 +21,8 @@ class ForwardModel(torch.nn.Module):
     image_shape: tuple[int, int] = IMAGE_SHAPE
 
     def check_mu(self, mu) -> torch.Tensor:
-        """Validate mu and return it; ValueError says what was expected."""
+        """Return mu if it is a finite float32/float64 tensor (B, n) rad in joint_names order;
+        else ValueError saying what was expected."""
         if not isinstance(mu, torch.Tensor):
             raise ValueError(f"Expected mu as a torch.Tensor (B, {len(self.joint_names)}); got {type(mu).__name__}")
         n = len(self.joint_names)
@@ -37,13 +38,17 @@ class ForwardModel(torch.nn.Module):
         return mu
 
     def forward(self, mu: torch.Tensor) -> torch.Tensor:
+        """mu (B, n) rad in joint_names order, validated -> the expected image (B, C, H, W) in [0, 1]
+        (C, H, W = 1, 56, 80 for the built-ins), differentiable in mu."""
         return self.predict(self.check_mu(mu))
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        """What a subclass implements: a validated mu (B, n) rad -> (B, C, H, W) in [0, 1]."""
         raise NotImplementedError(f"{type(self).__name__} must implement predict(mu)")
 
     @property
     def device(self) -> torch.device:
+        """The device of the model's first parameter or buffer (cpu if it has none)."""
         for t in list(self.parameters()) + list(self.buffers()):
             return t.device
         return torch.device("cpu")

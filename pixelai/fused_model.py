@@ -130,9 +130,12 @@ class FusedModel(ForwardModel):
 
     @property
     def members(self) -> torch.nn.ModuleList:
+        """The member ForwardModels (those of `likelihood`)."""
         return self.likelihood.members
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        """mu (B, n) rad -> the precision-weighted mean of the members' images (B, 1, H, W) in
+        [0, 1], for plots; perception compares the images through `likelihood`."""
         weights = self.likelihood.precisions
         total = sum(w * m(mu) for w, m in zip(weights, self.members))
         return total / sum(weights)

@@ -250,6 +250,9 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
     if not (is_real(tol) and math.isfinite(tol) and tol > 0) or bad_patience:
         raise ValueError(f"Expected tol > 0 (rad) and patience an int >= 1; got {tol!r}, {patience!r}")
     steps, patience, tol = int(steps), int(patience), float(tol)
+    for name, flag in (("history", history), ("early_exit", early_exit), ("clamp_to_limits", clamp_to_limits)):
+        if not isinstance(flag, bool):
+            raise ValueError(f"Expected {name} a bool; got {flag!r}")
     if method not in METHODS:
         raise ValueError(f"Expected method in {METHODS}; got {method!r}")
     if not is_real(error_blur) \

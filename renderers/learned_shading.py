@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from pixelai.constants import IMAGE_SHAPE, JOINT_LIMITS, JOINT_NAMES
-from pixelai.conv_decoder import atomic_torch_save
+from pixelai.conv_decoder import atomic_torch_save, load_weights_only
 from pixelai.forward_model import ForwardModel
 from pixelai.free_energy import jacobian_forward
 
@@ -144,6 +144,7 @@ class ShadedSilhouetteModel(ForwardModel):
         self.metadata: dict = {}
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        """mu (B, n) rad -> clamp(silhouette + shading, 0, 1), (B, 1, 56, 80)."""
         base = self.silhouette(mu)
         return (base + self.shading(base, mu).to(base.dtype)).clamp(0.0, 1.0)
 
@@ -185,12 +186,18 @@ class ShadedSilhouetteModel(ForwardModel):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"Expected a ShadingNet checkpoint at {path}; got no file")
-        blob = torch.load(path, map_location=map_location, weights_only=True)
+        blob = load_weights_only(path, map_location, "a PixelAI ShadingNet checkpoint (ShadedSilhouetteModel.save)")
         meta = blob.get("metadata", {}) if isinstance(blob, dict) else {}
+        if not isinstance(meta, dict):
+            raise ValueError(f"Expected the metadata of {path} a dict; got {type(meta).__name__}")
         if meta.get("architecture") != ARCHITECTURE or meta.get("version") != ARCHITECTURE_VERSION:
             raise ValueError(f"Expected architecture {ARCHITECTURE} version {ARCHITECTURE_VERSION} in {path}; got "
                              f"{meta.get('architecture')} version {meta.get('version')} (a checkpoint of another "
                              "model: the decoder's load with pixelai.ConvDecoder.from_checkpoint)")
+        missing = [key for key in ("config", "joint_min", "joint_max", "joint_names", "image_shape") if key not in meta]
+        if missing or "state_dict" not in blob:
+            raise ValueError(f"Expected config, joint ranges, joint_names, image_shape and a state_dict in {path}; got "
+                             f"none for {missing + ([] if 'state_dict' in blob else ['state_dict'])}")
         config = meta["config"]
         net = ShadingNet(meta["joint_min"], meta["joint_max"], joint_names=tuple(meta["joint_names"]),
                          config=ShadingConfig(channels=int(config["channels"]), dilations=tuple(config["dilations"])),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pixelai.constants import HEAD_POSE, JOINT_LIMITS, JOINT_NAMES
+from pixelai.number_checks import is_int, is_real
 from pixelai.preprocessing import preprocess
 
 from .assets import urdf_path
@@ -43,15 +44,10 @@ def apply_velocity(q, velocity, dt: float, max_step=None) -> np.ndarray:
     return np.clip(np.asarray(q, dtype=np.float64) + dq, _LOWER, _UPPER)
 
 
-def _is_real(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
-
-
 def _resolution(resolution) -> tuple[int, int]:
     """(width, height) from a pair of integers, refused unless one of SUPPORTED_RESOLUTIONS."""
     pair = tuple(resolution) if isinstance(resolution, (tuple, list, np.ndarray)) else None
-    if pair is None or len(pair) != 2 or not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-                                                 for x in pair):
+    if pair is None or len(pair) != 2 or not all(is_int(x) for x in pair):
         raise ValueError(f"Expected resolution as (width, height), one of {SUPPORTED_RESOLUTIONS}; "
                          f"got {resolution!r}")
     pair = (int(pair[0]), int(pair[1]))
@@ -82,9 +78,9 @@ class NaoWorld:
         import pybullet as p
 
         resolution = STANDARD_RESOLUTION if resolution is None else _resolution(resolution)
-        if not (_is_real(noise_std) and np.isfinite(noise_std) and noise_std >= 0):
+        if not (is_real(noise_std) and np.isfinite(noise_std) and noise_std >= 0):
             raise ValueError(f"Expected noise_std >= 0; got {noise_std!r}")
-        if max_step is not None and not (_is_real(max_step) and np.isfinite(max_step) and max_step > 0):
+        if max_step is not None and not (is_real(max_step) and np.isfinite(max_step) and max_step > 0):
             raise ValueError(f"Expected max_step > 0 (rad) or None; got {max_step!r}")
         self.resolution = resolution
         self.noise_std = float(noise_std)
@@ -125,7 +121,8 @@ class NaoWorld:
         self._frame = None
 
     def reset(self, q, *, seed=None, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Put the arm at q (rad, within the joint limits) and return the observation.
+        """Put the arm at q ((4,) rad in JOINT_NAMES order, within the joint limits) and return the
+        observation, (1, 56, 80) float32 in [0, 1].
 
         seed: if given, the pixel-noise generator restarts from it (as Gymnasium's
         ``reset(seed=...)``), so what follows does not depend on what the world rendered before.
@@ -140,7 +137,7 @@ class NaoWorld:
             names = [JOINT_NAMES[i] for i in np.flatnonzero(bad)]
             raise ValueError(f"Expected q within the joint limits {JOINT_LIMITS}; got {q} ({names} outside)")
         if seed is not None and rng is not None:
-            raise ValueError("Expected seed or rng, not both")
+            raise ValueError(f"Expected seed or rng, not both; got seed={seed!r} and rng={rng!r}")
         if seed is not None:
             self.seed, self._rng = seed, np.random.default_rng(seed)
         self._set(np.clip(q, _LOWER, _UPPER))
@@ -149,15 +146,16 @@ class NaoWorld:
         return self.observation()
 
     def step(self, velocity, dt: float) -> np.ndarray:
-        """Execute a joint-velocity command (rad/s) for dt seconds and return the observation.
+        """Execute a joint-velocity command ((4,) rad/s) for dt seconds and return the observation,
+        (1, 56, 80) float32 in [0, 1].
 
         The new angles are q + velocity * dt, each change limited to +-max_step when set, then
         clamped to the joint limits.
         """
         self._check_open()
         velocity = _vector(velocity, "velocity")
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"Expected dt > 0 (s); got {dt}")
+        if not (is_real(dt) and np.isfinite(dt) and dt > 0):
+            raise ValueError(f"Expected dt > 0 (s); got {dt!r}")
         self._set(apply_velocity(self._q, velocity, dt, self.max_step))
         return self.observation()
 

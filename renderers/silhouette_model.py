@@ -146,6 +146,7 @@ class SilhouetteModel(ForwardModel):
         return self.shader.prepare(*solids, self.camera.rays, self.camera.pixel_angle, self.camera.near, *grey)
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
+        """mu (B, n) rad -> the grey image (B, 1, 56, 80) in [0, 1], in mu's dtype."""
         return self._render(mu, coverage=False)
 
     def coverage(self, mu: torch.Tensor) -> torch.Tensor:

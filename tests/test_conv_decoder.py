@@ -251,6 +251,11 @@ def test_bad_construction_and_inputs():
         m(torch.zeros(2, 3))
     with pytest.raises(ValueError, match="finite"):
         m(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"shape \(B, 4\)"):
+        m.normalize(torch.zeros(2, 1))  # would broadcast to (2, 4)
+    for bad in ("0.1", True, 1.0):
+        with pytest.raises(ValueError, match="dropout"):
+            ConvDecoder(JMIN, JMAX, dropout=bad)
 
 
 SHIPPED_MAX_TEST_MSE = {1: 0.00075, 2: 0.00068}

@@ -170,6 +170,29 @@ def test_misuse_raises():
         ActiveInferenceAgent(model, {"sigma_v": 1.0})
     with pytest.raises(ValueError, match=r"Expected q0 of shape \(1, 2\)"):
         closed_loop(q0=[0.1, 0.2, 0.3])
+    fresh = ActiveInferenceAgent(model, PARAMS)
+    for what in (lambda: fresh.action_ridges, lambda: fresh.blurred, lambda: fresh.keep([0])):
+        with pytest.raises(RuntimeError, match="Expected reset"):
+            what()
+    for bad in (dict(clamp_to_limits="False"), dict(max_step="0.05"), dict(action_ridge=True, method="newton")):
+        with pytest.raises(ValueError, match="Expected (clamp_to_limits|max_step|action_ridge)"):
+            ActiveInferenceAgent(model, PARAMS, **bad)
+
+
+def test_keep_takes_indices_or_a_bool_mask():
+    agent = ActiveInferenceAgent(LinearModel(), PARAMS)
+    mu0 = torch.tensor([[0.1, 0.0], [0.2, 0.0], [0.3, 0.0]], dtype=torch.float64)
+    agent.reset(mu0)
+    agent.keep(torch.tensor([False, True, True]))  # a mask, not the indices 0, 1, 1
+    assert torch.equal(agent.mu, mu0[1:])
+    agent.keep(np.array([1]))
+    assert torch.equal(agent.mu, mu0[2:])
+    for bad, match in ((torch.tensor([True, False]), r"bool mask of shape \(1,\)"), ([1], r"in \[0, 1\)"),
+                       ([-1], r"in \[0, 1\)"), ([0.0], "int indices")):
+        with pytest.raises(ValueError, match=match):
+            agent.keep(bad)
+    agent.keep([])
+    assert agent.mu.shape == (0, 2)
 
 
 # -- the simulated NAO ----------------------------------------------------------------------------

@@ -248,6 +248,9 @@ def test_bad_steps_and_options_raise():
         ActiveInferenceAgent(torch.nn.Linear(2, 2), params())
     with pytest.raises(ValueError, match="Expected gradient_space in"):
         ActiveInferenceAgent(model, params(), gradient_space="deg")  # at construction, not at reset
+    for flag in ("history", "early_exit", "clamp_to_limits"):
+        with pytest.raises(ValueError, match=f"Expected {flag} a bool; got 'False'"):
+            perceive(model, x, mu0, params(), 5, **{flag: "False"})  # a non-empty string would read as true
 
 
 def test_numpy_numbers_are_numbers():

@@ -101,6 +101,14 @@ def test_checkpoint_round_trip_and_refusals(silhouette, tmp_path):
         ShadedSilhouetteModel.from_checkpoint(pixelai.conv_decoder.SHIPPED_CHECKPOINT)
     with pytest.raises(FileNotFoundError, match="Expected a ShadingNet checkpoint"):
         ShadedSilhouetteModel.from_checkpoint(tmp_path / "none.pt")
+    (tmp_path / "text.pt").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="Expected a PixelAI ShadingNet checkpoint .* refuses"):
+        ShadedSilhouetteModel.from_checkpoint(tmp_path / "text.pt")
+    blob = torch.load(path, weights_only=True)
+    del blob["metadata"]["config"]
+    torch.save(blob, tmp_path / "no_config.pt")
+    with pytest.raises(ValueError, match=r"got none for \['config'\]"):
+        ShadedSilhouetteModel.from_checkpoint(tmp_path / "no_config.pt")
     blob = torch.load(path, weights_only=True)
     blob["state_dict"]["convs.0.weight"] = torch.zeros(5, 7, 5, 5)
     torch.save(blob, tmp_path / "other.pt")

@@ -100,6 +100,9 @@ def test_bad_inputs(world):
         world.step([np.nan, 0, 0, 0], 0.1)
     with pytest.raises(ValueError, match="dt > 0"):
         world.step([0, 0, 0, 0], 0.0)
+    for bad in (True, "0.1"):
+        with pytest.raises(ValueError, match="dt > 0"):
+            world.step([0, 0, 0, 0], bad)
     with pytest.raises(ValueError, match="resolution"):
         NaoWorld(resolution=(100, 100))
     for bad in ("640x480", 640, (640.0, 480.0), (640, 480, 3)):
