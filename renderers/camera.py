@@ -29,8 +29,10 @@ class CameraSpec:
 
     @property
     def tan_half_h(self) -> float:
+        """tan(fov_h / 2), dimensionless."""
         return math.tan(math.radians(self.fov_h_deg) / 2)
 
     @property
     def tan_half_v(self) -> float:
+        """tan(fov_v / 2), dimensionless."""
         return math.tan(math.radians(self.fov_v_deg) / 2)

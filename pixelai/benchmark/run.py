@@ -648,6 +648,9 @@ def iter_results(out: Path, cfg: BenchmarkConfig):
 
 
 def summarise(out: Path, cfg: BenchmarkConfig) -> dict:
+    """{"provenance": config.json's record, "results": {model: {task: {"level": summary}}}} over the
+    finished (model, task, level)s in out: joint errors in deg (mean, std per joint), steps, for
+    action the success rate, and each run's seconds and inference parameters."""
     summary = {"provenance": json.loads((out / "config.json").read_text()), "results": {}}
     for name, task, level, r in iter_results(out, cfg):
         if task == "perception":

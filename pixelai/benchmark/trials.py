@@ -75,6 +75,7 @@ class TrialSet:
         return np.repeat(np.arange(c), t), self.starts[level].reshape(c * t, -1)
 
     def save(self, path) -> Path:
+        """Write the trial set (cores, starts, core images and config) to an .npz, atomically."""
         path = Path(path)
         with atomic_path(path, suffix=".tmp.npz") as tmp:
             np.savez_compressed(tmp, cores=self.cores, core_images=self.core_images, start_core=self.start_core,
@@ -84,6 +85,7 @@ class TrialSet:
 
     @classmethod
     def load(cls, path) -> "TrialSet":
+        """The trial set that `save` wrote to path."""
         with np.load(path, allow_pickle=False) as f:
             cfg = {**ADDED_TRIAL_SETTINGS, **json.loads(str(f["config"]))}
             cfg["perturbation_deg"] = tuple(cfg["perturbation_deg"])
