@@ -92,7 +92,9 @@ class ConvDecoder(ForwardModel):
 
     def normalize(self, mu: torch.Tensor) -> torch.Tensor:
         """Radians (B, n) -> the network's input in [-1, 1] over the training range."""
-        self.check_mu(mu)
+        return self._normalized(self.check_mu(mu))
+
+    def _normalized(self, mu: torch.Tensor) -> torch.Tensor:  # mu already checked (predict, jacobian)
         return (mu - self.joint_min.to(mu.dtype)) * self.input_scale.to(mu.dtype) - 1.0
 
     def fourier_features(self, x: torch.Tensor) -> torch.Tensor:
@@ -131,7 +133,7 @@ class ConvDecoder(ForwardModel):
 
     def predict(self, mu: torch.Tensor) -> torch.Tensor:
         """mu (B, n) rad -> the expected image (B, 1, 56, 80) in [0, 1], in the network's dtype."""
-        x = self.normalize(mu).to(self.joint_min.dtype)
+        x = self._normalized(mu).to(self.joint_min.dtype)
         h = self.ff_layers[1:](self._first_layer(x)).view(-1, *self.grid)
         return self.conv_layers(h).to(mu.dtype)
 
@@ -151,7 +153,7 @@ class ConvDecoder(ForwardModel):
         mu = self.check_mu(mu)
         b, n = mu.shape
         with torch.no_grad():
-            x = self.normalize(mu).to(self.joint_min.dtype)
+            x = self._normalized(mu).to(self.joint_min.dtype)
             t = torch.diag_embed(self.input_scale.expand(b, n)).reshape(b * n, n)  # rows: (trial, joint)
             h, t = self._first_layer(x), nn.functional.linear(t, self.ff_layers[0].weight)
             if self.fourier is not None:
