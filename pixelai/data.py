@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from .atomic_io import atomic_path
 from .constants import IMAGE_SHAPE, JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
-from .number_checks import is_int
+from .number_checks import check_number_fields, is_int
 
 METHODS = ("uniform", "operator", "gaussian")
 GAUSSIANS = ("fitted", "authors")  # the third set's Gaussian: fitted to this operator set, or the authors' fit
@@ -59,6 +59,7 @@ class DatasetConfig:
     where the hand turns its fingers to the camera."""
 
     def __post_init__(self):
+        check_number_fields(self)
         if self.samples < 10:
             raise ValueError(f"Expected samples >= 10; got {self.samples}")
         fr = (self.uniform_fraction, self.operator_fraction)

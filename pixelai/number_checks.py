@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from dataclasses import fields
 
 import numpy as np
 
@@ -30,3 +31,16 @@ def is_real(value) -> bool:
 def is_int(value) -> bool:
     """An integer, Python's or numpy's (np.int64(5) is one), not a bool."""
     return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def check_number_fields(config) -> None:
+    """ValueError unless every field of the dataclass `config` annotated int holds a Python int and
+    every one annotated float a real number (bools refused): a string or None there would otherwise
+    fail later in a comparison or give a wrong count. Int fields stay Python ints, for JSON."""
+    for field in fields(config):
+        value = getattr(config, field.name)
+        kind = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
+        if kind == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ValueError(f"Expected {field.name} a Python int; got {value!r}")
+        if kind == "float" and not (is_real(value) and math.isfinite(value)):
+            raise ValueError(f"Expected {field.name} a finite real number; got {value!r}")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pixelai.number_checks import check_number_fields
+
 CAMERA_LINK = "CameraBottom_frame"
 
 
@@ -22,6 +24,7 @@ class CameraSpec:
     far: float = 5.0
 
     def __post_init__(self):
+        check_number_fields(self)
         if not (0 < self.fov_h_deg < 180 and 0 < self.fov_v_deg < 180):
             raise ValueError(f"Expected fields of view in (0, 180) deg; got {self.fov_h_deg}, {self.fov_v_deg}")
         if not (0 < self.near < self.far):

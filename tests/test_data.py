@@ -63,6 +63,11 @@ def test_fit_gaussian_is_maximum_likelihood():
 
 
 def test_bad_config():
+    for kw, match in ((dict(samples="3200"), "samples a Python int"), (dict(seed=np.int64(1)), "seed a Python int"),
+                      (dict(seed=True), "seed a Python int"), (dict(noise_std="0.1"), "noise_std a finite real"),
+                      (dict(gaussian_scale=None), "gaussian_scale a finite real")):
+        with pytest.raises(ValueError, match=match):
+            DatasetConfig(**kw)
     with pytest.raises(ValueError, match="fractions"):
         DatasetConfig(uniform_fraction=0.7, operator_fraction=0.5)
     with pytest.raises(ValueError, match="samples"):

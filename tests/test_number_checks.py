@@ -59,3 +59,11 @@ def test_bad_reals_are_refused():
             GaussianBlur(bad)
     with pytest.raises(ValueError, match="steps an int >= 0"):
         settle(None, None, None, steps=np.float64(2.0))
+
+
+def test_config_number_fields_are_checked():
+    from renderers.camera import CameraSpec
+
+    with pytest.raises(ValueError, match="Expected fov_h_deg a finite real number; got '60'"):
+        CameraSpec(fov_h_deg="60")
+    assert CameraSpec(near=np.float64(0.02)).near == 0.02
