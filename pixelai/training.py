@@ -34,6 +34,7 @@ from .conv_decoder import MAX_FOURIER_BANDS, ConvDecoder, atomic_torch_save
 from .data import load_datasets
 from .fixed_point_loss import fixed_point_penalty, fixed_point_shift, settled_shift
 from .image_blur import GaussianBlur
+from .number_checks import check_number_fields
 from .perception import eval_mode
 
 
@@ -65,6 +66,7 @@ class TrainConfig:
     loss_blur: float = 2.0
 
     def __post_init__(self):
+        check_number_fields(self)
         if not (self.lr > 0 and 0 < self.lr_decay <= 1 and self.lr_decay_every > 0 and self.batch_size > 0):
             raise ValueError(f"Expected positive lr, batch_size, lr_decay_every and lr_decay in (0, 1]; got {self}")
         if not 0 < self.test_fraction < 1:

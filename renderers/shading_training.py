@@ -21,6 +21,7 @@ from tqdm import tqdm
 from pixelai.atomic_io import atomic_text
 from pixelai.conv_decoder import atomic_torch_save
 from pixelai.data import load_datasets
+from pixelai.number_checks import check_number_fields
 from pixelai.training import plot_loss_curve, split_indices
 
 from .learned_shading import ShadedSilhouetteModel, ShadingConfig, ShadingNet, default_joint_range
@@ -44,6 +45,7 @@ class ShadingTrainConfig:
     dilations: tuple[int, ...] = (1, 2, 4, 8, 1, 2)
 
     def __post_init__(self):
+        check_number_fields(self)
         object.__setattr__(self, "dilations", tuple(self.dilations))
         for name in ("batch_size", "max_steps", "eval_every", "eval_views"):
             value = getattr(self, name)

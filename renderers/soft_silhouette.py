@@ -30,6 +30,8 @@ from typing import NamedTuple
 
 import torch
 
+from pixelai.number_checks import check_number_fields
+
 # Measured from the world's own renders (NaoWorld at its standard 160x120 resolution,
 # preprocessed; 32 in-view poses, seed 1) by `python experiments/silhouette_vs_world.py --calibrate`.
 WORLD_BACKGROUND = 0.607843  # mean observation where no arm pixel reaches (155 / 255)
@@ -64,6 +66,7 @@ class ShaderSettings:
     tile_size: int = 8
 
     def __post_init__(self):
+        check_number_fields(self)
         if not (math.isfinite(self.sharpness) and self.sharpness > 0):
             raise ValueError(f"Expected sharpness > 0; got {self.sharpness}")
         for name in ("background", "arm"):
@@ -93,6 +96,7 @@ class SharpnessSchedule:
     steps: int = 500
 
     def __post_init__(self):
+        check_number_fields(self)
         if not (self.start > 0 and self.end > 0 and self.steps >= 1):
             raise ValueError(f"Expected start > 0, end > 0 and steps >= 1; got {self}")
 

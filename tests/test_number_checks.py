@@ -67,3 +67,14 @@ def test_config_number_fields_are_checked():
     with pytest.raises(ValueError, match="Expected fov_h_deg a finite real number; got '60'"):
         CameraSpec(fov_h_deg="60")
     assert CameraSpec(near=np.float64(0.02)).near == 0.02
+    from pixelai.benchmark import TrialConfig
+    from pixelai.training import TrainConfig
+    from renderers.soft_silhouette import ShaderSettings, SharpnessSchedule
+
+    for make, match in ((lambda: TrainConfig(lr="1e-4"), "lr a finite real"),
+                        (lambda: TrainConfig(batch_size=np.int64(200)), "batch_size a Python int"),
+                        (lambda: TrialConfig(n_cores="50"), "n_cores a Python int"),
+                        (lambda: ShaderSettings(sharpness=None), "sharpness a finite real"),
+                        (lambda: SharpnessSchedule(steps=10.0), "steps a Python int")):
+        with pytest.raises(ValueError, match=match):
+            make()

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..atomic_io import atomic_path
 from ..constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
+from ..number_checks import check_number_fields
 
 LEVELS = (1, 2, 3)
 _LOWER = np.array([JOINT_LIMITS[n][0] for n in JOINT_NAMES])
@@ -41,16 +42,17 @@ class TrialConfig:
     noise_std: float = 0.007
 
     def __post_init__(self):
-        if self.n_cores < 2 or self.tests_per_core < 1:
-            raise ValueError(f"Expected n_cores >= 2 and tests_per_core >= 1; got {self.n_cores}, {self.tests_per_core}")
-        lo, hi = self.perturbation_deg
-        if not 0 < lo <= hi:
-            raise ValueError(f"Expected 0 < perturbation_deg[0] <= perturbation_deg[1]; got {self.perturbation_deg}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"Expected seed an int >= 0; got {self.seed!r}")
         if not (isinstance(self.noise_std, (int, float)) and 0 <= self.noise_std < 1):
             raise ValueError(f"Expected noise_std in [0, 1) (the pixel noise's std, images in [0, 1]); "
                              f"got {self.noise_std!r}")
+        check_number_fields(self)
+        if self.n_cores < 2 or self.tests_per_core < 1:
+            raise ValueError(f"Expected n_cores >= 2 and tests_per_core >= 1; got {self.n_cores}, {self.tests_per_core}")
+        lo, hi = self.perturbation_deg
+        if not 0 < lo <= hi:
+            raise ValueError(f"Expected 0 < perturbation_deg[0] <= perturbation_deg[1]; got {self.perturbation_deg}")
         if not 0 <= self.min_start_coverage <= self.min_coverage:
             raise ValueError(f"Expected 0 <= min_start_coverage <= min_coverage ({self.min_coverage}); "
                              f"got {self.min_start_coverage}")
