@@ -24,7 +24,7 @@ from .free_energy import (action_derivative, adapt_action_ridge, adapt_sigma_v, 
                           prediction_error, solve_metric, to_normalized)
 from .image_blur import GaussianBlur
 from .inference_params import GRADIENT_SPACES, InferenceParams
-from .number_checks import is_int, is_real, nonnegative, nonnegative_int
+from .number_checks import is_int, nonnegative, nonnegative_int, positive
 from .perception import (DivergenceError, check_beliefs, check_images, check_model, check_prediction,
                          divergence_message, eval_mode, gradient_scale, joint_bounds, perceive, sensory_form)
 
@@ -170,8 +170,7 @@ class ActiveInferenceAgent:
         jacobian_tol = nonnegative(jacobian_tol, "jacobian_tol", "rad")
         if jacobian_tol > 0 and method != "newton":
             raise ValueError(f"Expected jacobian_tol only with method='newton'; got method={method!r}")
-        if not (is_real(max_step) and math.isfinite(max_step) and max_step > 0):
-            raise ValueError(f"Expected max_step > 0 (rad); got {max_step!r}")
+        max_step = positive(max_step, "max_step", "rad")
         action_ridge = nonnegative(action_ridge, "action_ridge", "the Newton metric's ridge")
         if action_ridge > 0 and method != "newton":
             raise ValueError(f"Expected action_ridge only with method='newton'; got method={method!r}")
@@ -181,8 +180,7 @@ class ActiveInferenceAgent:
         if action_trust_window and (method != "newton" or action_error != "goal"):
             raise ValueError("Expected action_trust_window only with method='newton' and action_error='goal'; got "
                              f"method={method!r}, action_error={action_error!r}")
-        if not (is_real(action_trust_floor) and math.isfinite(action_trust_floor) and action_trust_floor > 0):
-            raise ValueError(f"Expected action_trust_floor > 0; got {action_trust_floor!r}")
+        action_trust_floor = positive(action_trust_floor, "action_trust_floor", "the ridge's lower bound")
         action_blur = nonnegative(action_blur, "action_blur", "pixels")
         if action_blur and action_error != "goal":
             raise ValueError(f"Expected action_blur only with action_error='goal'; got action_error={action_error!r}")

@@ -13,7 +13,7 @@ from torch import nn
 from .atomic_io import atomic_path
 from .constants import IMAGE_SHAPE, JOINT_NAMES
 from .forward_model import ForwardModel
-from .number_checks import is_int, is_real
+from .number_checks import is_int, is_real, nonnegative
 
 ARCHITECTURE = "pixelai.ConvDecoder"
 ARCHITECTURE_VERSION = 1
@@ -199,8 +199,7 @@ class ConvDecoder(ForwardModel):
         """
         if not is_int(factor) or factor < 1:
             raise ValueError(f"Expected factor an int >= 1; got {factor!r}")
-        if not (is_real(noise) and math.isfinite(noise) and noise >= 0):
-            raise ValueError(f"Expected noise >= 0; got {noise!r}")
+        noise = nonnegative(noise, "noise", "a fraction of each tensor's std")
         wide = ConvDecoder(self.joint_min.cpu().numpy(), self.joint_max.cpu().numpy(), joint_names=self.joint_names,
                            dropout=self.conv_layers[8].p, width=self.width * factor,
                            fourier_bands=self.fourier_bands).to(self.joint_min.dtype)

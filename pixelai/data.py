@@ -77,7 +77,7 @@ class DatasetConfig:
                              f"{self.noise_std}, {self.camera_rate_hz}, {self.operator_speed}, {self.centre_box}")
         if self.gaussian not in GAUSSIANS:
             raise ValueError(f"Expected gaussian in {GAUSSIANS}; got {self.gaussian!r}")
-        if not (isinstance(self.gaussian_scale, (int, float)) and 0 < self.gaussian_scale <= 10):
+        if not 0 < self.gaussian_scale <= 10:
             raise ValueError(f"Expected 0 < gaussian_scale <= 10; got {self.gaussian_scale!r}")
         object.__setattr__(self, "gaussian_box", tuple(_check_box(entry) for entry in self.gaussian_box))
         names = [joint for joint, _, _ in self.gaussian_box]

@@ -16,6 +16,13 @@ def nonnegative(value, name: str, unit: str) -> float:
     return float(value)
 
 
+def positive(value, name: str, unit: str) -> float:
+    """value as a float if it is a finite real > 0 (not a bool); else ValueError naming it."""
+    if not is_real(value) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"Expected {name} > 0 ({unit}); got {value!r}")
+    return float(value)
+
+
 def nonnegative_int(value, name: str, unit: str) -> int:
     """value if it is an int >= 0 (not a bool); else ValueError naming it."""
     if not is_int(value) or value < 0:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pixelai.constants import HEAD_POSE, JOINT_LIMITS, JOINT_NAMES
-from pixelai.number_checks import is_int, is_real
+from pixelai.number_checks import is_int, nonnegative, positive
 from pixelai.preprocessing import preprocess
 
 from .assets import urdf_path
@@ -78,12 +78,11 @@ class NaoWorld:
         import pybullet as p
 
         resolution = STANDARD_RESOLUTION if resolution is None else _resolution(resolution)
-        if not (is_real(noise_std) and np.isfinite(noise_std) and noise_std >= 0):
-            raise ValueError(f"Expected noise_std >= 0; got {noise_std!r}")
-        if max_step is not None and not (is_real(max_step) and np.isfinite(max_step) and max_step > 0):
-            raise ValueError(f"Expected max_step > 0 (rad) or None; got {max_step!r}")
+        noise_std = nonnegative(noise_std, "noise_std", "the [0, 1] scale")
+        if max_step is not None:
+            max_step = positive(max_step, "max_step", "rad, or None")
         self.resolution = resolution
-        self.noise_std = float(noise_std)
+        self.noise_std = noise_std
         self.seed = seed
         self.max_step = max_step
         self.camera = camera or CameraSpec()
@@ -154,8 +153,7 @@ class NaoWorld:
         """
         self._check_open()
         velocity = _vector(velocity, "velocity")
-        if not (is_real(dt) and np.isfinite(dt) and dt > 0):
-            raise ValueError(f"Expected dt > 0 (s); got {dt!r}")
+        dt = positive(dt, "dt", "s")
         self._set(apply_velocity(self._q, velocity, dt, self.max_step))
         return self.observation()
 

@@ -9,7 +9,7 @@ from pixelai.constants import JOINT_LIMITS, JOINT_NAMES
 from pixelai.fixed_point_loss import settle
 from pixelai.image_blur import GaussianBlur
 from pixelai.multi_start import local_candidates, prior_candidates
-from pixelai.number_checks import is_int, is_real, nonnegative, nonnegative_int
+from pixelai.number_checks import is_int, is_real, nonnegative, nonnegative_int, positive
 from pixelai.robust_likelihood import check_robust_scale
 
 
@@ -29,6 +29,10 @@ def test_nonnegative_returns_python_numbers():
         nonnegative(-1, "x", "rad")
     with pytest.raises(ValueError, match="Expected n an int >= 0"):
         nonnegative_int(2.0, "n", "steps")
+    assert type(positive(np.float32(0.5), "dt", "s")) is float
+    for bad in (0, -1.0, float("inf"), "1", True):
+        with pytest.raises(ValueError, match=r"Expected dt > 0 \(s\); got"):
+            positive(bad, "dt", "s")
 
 
 def test_numpy_numbers_give_the_same_results():
