@@ -26,8 +26,8 @@ import torch
 from .constants import JOINT_LIMITS, JOINT_NAMES, NAO_GAUSSIAN_COV, NAO_GAUSSIAN_MEAN
 from .ensemble_model import variance_precision
 from .image_blur import GaussianBlur
-from .number_checks import is_int, is_real
-from .perception import check_beliefs, check_images, eval_mode, sensory_form
+from .number_checks import is_int, nonnegative, positive
+from .perception import check_beliefs, check_images, error_blur_filter, eval_mode, sensory_form
 from .robust_likelihood import cauchy_cost, check_robust_scale
 
 MAX_DRAWS_PER_CANDIDATE = 100
@@ -64,8 +64,7 @@ def local_candidates(mu0: torch.Tensor, count: int, *, spread: float, seeds, joi
     the model's far minima."""
     if not is_int(count) or count < 1:
         raise ValueError(f"Expected count an int >= 1; got {count!r}")
-    if not is_real(spread) or not (math.isfinite(spread) and spread > 0):
-        raise ValueError(f"Expected spread > 0 (rad); got {spread!r}")
+    spread = positive(spread, "spread", "rad")
     if mu0.ndim != 2 or mu0.shape[1] != len(joint_names):
         raise ValueError(f"Expected mu0 of shape (B, {len(joint_names)}); got {tuple(mu0.shape)}")
     seeds = [int(seed) for seed in seeds]
@@ -109,13 +108,6 @@ def _variance_precision(model, mu: torch.Tensor, variance_weight: float, blur: G
     return torch.cat(parts)
 
 
-def _blur(error_blur: float) -> GaussianBlur | None:
-    if not is_real(error_blur) \
-            or not (math.isfinite(error_blur) and error_blur >= 0):
-        raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
-    return GaussianBlur(error_blur) if error_blur > 0 else None
-
-
 def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, robust_scale: float | None = None,
                  batch_size: int = 256) -> torch.Tensor:
     """(B,) mean squared prediction error of beliefs mu (B, n) rad on images (B, 1, H, W) in [0, 1],
@@ -129,7 +121,7 @@ def visual_error(model, images, mu: torch.Tensor, *, error_blur: float = 0.0, ro
     bad = ~torch.isfinite(mu).all(dim=1)
     safe = check_beliefs(model, torch.where(bad[:, None], torch.zeros_like(mu), mu), name="mu", clamp_to_limits=False)
     x = check_images(model, images, safe)
-    blur = _blur(error_blur)
+    blur = error_blur_filter(error_blur)
     robust = check_robust_scale(robust_scale)
     e = _observed(model, x, blur) - _predicted(model, safe, blur, batch_size)
     variance_weight = getattr(model, "variance_weight", None)
@@ -149,8 +141,7 @@ def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, co
     nearest of all."""
     if not is_int(count) or count < 1:
         raise ValueError(f"Expected count an int >= 1; got {count!r}")
-    if not (math.isfinite(separation) and separation >= 0):
-        raise ValueError(f"Expected separation >= 0 (rad); got {separation!r}")
+    separation = nonnegative(separation, "separation", "rad")
     mu0 = check_beliefs(model, mu0)
     candidates = torch.as_tensor(candidates).to(mu0)
     per_trial = candidates.ndim == 3
@@ -165,7 +156,7 @@ def screen_starts(model, images, mu0: torch.Tensor, candidates: torch.Tensor, co
     x = check_images(model, images, mu0)
     starts = [mu0]
     if count > 1:
-        blur = _blur(error_blur)
+        blur = error_blur_filter(error_blur)
         obs = _observed(model, x, blur).double()
         if per_trial:
             pred = _predicted(model, flat, blur, batch_size).double().reshape(len(mu0), available, -1)

@@ -31,7 +31,7 @@ from .ensemble_model import variance_precision
 from .forward_model import ForwardModel
 from .image_blur import GaussianBlur
 from .inference_params import GRADIENT_SPACES, InferenceParams
-from .number_checks import is_int, is_real
+from .number_checks import is_int, is_real, nonnegative
 from .robust_likelihood import cauchy_cost, cauchy_weights, check_robust_scale
 
 LIMIT_SLACK = 1e-6
@@ -202,6 +202,12 @@ def divergence_message(trial: int, step: int, what: str) -> str:
 METHODS = ("gradient", "newton")
 
 
+def error_blur_filter(error_blur: float) -> GaussianBlur | None:
+    """The low-pass of the prediction error: std error_blur pixels (>= 0; 0: none)."""
+    error_blur = nonnegative(error_blur, "error_blur", "pixels")
+    return GaussianBlur(error_blur) if error_blur > 0 else None
+
+
 def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: int, *,
              history: bool = False, early_exit: bool = False, tol: float = 1e-4, patience: int = 20,
              gradient_space: str | None = None, clamp_to_limits: bool = True,
@@ -255,10 +261,7 @@ def perceive(model, images, mu0: torch.Tensor, params: InferenceParams, steps: i
             raise ValueError(f"Expected {name} a bool; got {flag!r}")
     if method not in METHODS:
         raise ValueError(f"Expected method in {METHODS}; got {method!r}")
-    if not is_real(error_blur) \
-            or not (math.isfinite(error_blur) and error_blur >= 0):
-        raise ValueError(f"Expected error_blur >= 0 (pixels); got {error_blur!r}")
-    blur = GaussianBlur(error_blur) if error_blur > 0 else None
+    blur = error_blur_filter(error_blur)
     robust = check_robust_scale(robust_scale)
     if robust is not None and method != "newton":
         raise ValueError(f"Expected method='newton' with robust_scale; got method={method!r}")
